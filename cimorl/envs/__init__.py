@@ -1,6 +1,6 @@
 """Scenarios as pure batched tensor functions, with TorchRL and PettingZoo faces."""
 
-from cimorl.envs._common import PDDynamics, Scenario
+from cimorl.envs._common import LeafSpec, PDDynamics, Scenario
 from cimorl.envs.attack_defend import (
     AttackDefendConfig,
     AttackDefendEnv,
@@ -8,6 +8,7 @@ from cimorl.envs.attack_defend import (
     AttackDefendScenario,
 )
 from cimorl.envs.pettingzoo_env import MOPettingZooWrapper, ScenarioParallelEnv
+from cimorl.envs.pettingzoo_factory import make_pettingzoo_env
 from cimorl.envs.resource import (
     ResourceAssignmentConfig,
     ResourceAssignmentEnv,
@@ -15,12 +16,17 @@ from cimorl.envs.resource import (
     ResourceAssignmentScenario,
 )
 from cimorl.envs.torchrl_env import ScenarioEnv
+from cimorl.envs.transforms import EpisodeWeights, FixedWeights, FullAdjacency
 
 __all__ = [
     "AttackDefendConfig",
     "AttackDefendEnv",
     "AttackDefendParallelEnv",
     "AttackDefendScenario",
+    "EpisodeWeights",
+    "FixedWeights",
+    "FullAdjacency",
+    "LeafSpec",
     "MOPettingZooWrapper",
     "PDDynamics",
     "ResourceAssignmentConfig",
@@ -30,4 +36,5 @@ __all__ = [
     "Scenario",
     "ScenarioEnv",
     "ScenarioParallelEnv",
+    "make_pettingzoo_env",
 ]

@@ -1,127 +1,46 @@
-"""Shared pieces of the scenario cores: PD double-integrator dynamics, distances, validation."""
+"""Shared pieces of the scenario cores: the ``Scenario`` base, leaf specs, input validation.
+
+The geometry (PD dynamics, exact pair distances) lives in :mod:`cimorl.envs._geometry` and is
+re-exported here.
+"""
 
 from __future__ import annotations
 
 import abc
+import math
+import numbers
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from cimorl._utils import require
+from cimorl.envs._geometry import PairDifference, PairSum, PDDynamics, pairwise_distance
+
 __all__ = [
+    "MAX_ENV_BYTES",
+    "MAX_TABLE_BYTES",
     "LeafSpec",
     "PDDynamics",
     "PairDifference",
     "PairSum",
     "Scenario",
     "check_action",
+    "check_config_fields",
+    "check_sizes",
     "check_state",
     "pairwise_distance",
 ]
 
-
-@dataclass(frozen=True)
-class PDDynamics:
-    """Double integrator stabilised by ``a = kp (u - p) - kd v`` (paper, Appendix), inside [-1, 1]^dim.
-
-    Integrated with semi-implicit Euler at ``1 / dt`` Hz: ``v += a dt`` then ``p += v dt``. A
-    position that leaves the box is clamped to the wall and the velocity component into the wall
-    is zeroed (an inelastic wall), so the state never leaves [-1, 1]^dim.
-    """
-
-    kp: float = 7.0
-    kd: float = 5.0
-    dt: float = 0.05
-    bound: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.kp <= 0 or self.kd <= 0 or self.dt <= 0 or self.bound <= 0:
-            raise ValueError(
-                f"PDDynamics needs kp, kd, dt and bound > 0, got kp={self.kp}, kd={self.kd}, "
-                f"dt={self.dt}, bound={self.bound}"
-            )
-
-    def __call__(
-        self, pos: torch.Tensor, vel: torch.Tensor, ref: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One step for position ``pos``, velocity ``vel`` and position reference ``ref`` [..., dim]."""
-        acc = self.kp * (ref - pos) - self.kd * vel
-        vel = vel + self.dt * acc
-        new_pos = pos + self.dt * vel
-        clamped = new_pos.clamp(-self.bound, self.bound)
-        # zero the velocity where the wall stopped the motion
-        vel = torch.where(clamped != new_pos, torch.zeros_like(vel), vel)
-        return clamped, vel
-
-
-def pairwise_distance(a: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
-    """Euclidean distances ``[..., n, m]`` between the points of ``a`` [..., n, d] and ``b`` [..., m, d].
-
-    Computed from the differences (not ``cdist``'s matrix trick) so that it is exact, symmetric,
-    and exactly 0 on the diagonal when ``b`` is ``a``.
-    """
-    b = a if b is None else b
-    return (a.unsqueeze(-2) - b.unsqueeze(-3)).norm(dim=-1)
-
-
-class PairDifference:
-    """Differences ``x[a_p] - x[b_p]`` and their norms for a fixed list of index pairs.
-
-    Small point sets (a few agents per env, many envs) make broadcasted ``x[:, :, None] - x[:, None]``
-    slow on CPU: the innermost dims are tiny. Here both are one matrix product over the flattened
-    points, with ±1 / 0 coefficients, so each difference is exactly the rounded ``x_a - x_b``;
-    the squared norms are a second product that sums coordinates.
-
-    Args:
-        index_a: ``[P]`` indices of the first point of each pair.
-        index_b: ``[P]`` indices of the second point of each pair.
-        n_points: number of points per batch element.
-        dim: coordinates per point.
-    """
-
-    def __init__(self, index_a: torch.Tensor, index_b: torch.Tensor, n_points: int, dim: int):
-        index_a, index_b = torch.as_tensor(index_a), torch.as_tensor(index_b)
-        n_pairs = index_a.numel()
-        diff = torch.zeros(n_points, dim, n_pairs, dim)
-        coord = torch.arange(dim)
-        pair = torch.arange(n_pairs)
-        diff[index_a[:, None], coord, pair[:, None], coord] += 1.0
-        diff[index_b[:, None], coord, pair[:, None], coord] -= 1.0
-        self.n_pairs, self.n_points, self.dim = n_pairs, n_points, dim
-        self._diff = {torch.device("cpu"): diff.reshape(n_points * dim, n_pairs * dim)}
-        self._sum = {torch.device("cpu"): torch.eye(n_pairs).repeat_interleave(dim, 0)}
-
-    def _on(self, cache: dict, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-        key = (device, dtype)
-        if key not in cache:
-            cache[key] = cache[torch.device("cpu")].to(device=device, dtype=dtype)
-        return cache[key]
-
-    def __call__(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``points`` [*B, n_points, dim] -> differences [*B, P, dim] and distances [*B, P]."""
-        batch = points.shape[:-2]
-        flat = points.reshape(-1, self.n_points * self.dim)
-        rel = flat @ self._on(self._diff, points.device, points.dtype)
-        dist = ((rel * rel) @ self._on(self._sum, points.device, points.dtype)).sqrt()
-        return rel.reshape(*batch, self.n_pairs, self.dim), dist.reshape(*batch, self.n_pairs)
-
-
-class PairSum(PairDifference):
-    """Sums ``x[a_p] + x[b_p]`` for a fixed list of index pairs, as one exact matrix product."""
-
-    def __init__(self, index_a: torch.Tensor, index_b: torch.Tensor, n_points: int, dim: int):
-        super().__init__(index_a, index_b, n_points, dim)
-        cpu = torch.device("cpu")
-        diff = self._diff[cpu].reshape(n_points, dim, self.n_pairs, dim)
-        self._diff = {cpu: diff.abs().reshape(n_points * dim, self.n_pairs * dim)}
-
-    def __call__(self, points: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        """``points`` [*B, n_points, dim] -> sums [*B, P, dim]."""
-        batch = points.shape[:-2]
-        flat = points.reshape(-1, self.n_points * self.dim)
-        out = flat @ self._on(self._diff, points.device, points.dtype)
-        return out.reshape(*batch, self.n_pairs, self.dim)
+#: largest estimated size of ONE env's state + observation + step intermediates (bytes): a config
+#: above it is refused upfront instead of hanging in a huge allocation
+MAX_ENV_BYTES = 50 * 2**20
+#: largest estimated size of a scenario's fixed index tables, shared by all envs (bytes)
+MAX_TABLE_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)
@@ -134,27 +53,40 @@ class LeafSpec:
     high: float | None = None
 
 
-def check_action(name: str, action: torch.Tensor, expected: torch.Size) -> torch.Tensor:
-    """Raise a ``ValueError`` naming ``name`` when the action has the wrong shape or holds NaN.
+def check_action(
+    name: str, action: torch.Tensor, expected: torch.Size, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """Raise a ``ValueError`` naming group ``name`` on a wrong type, shape or dtype, or on NaN.
 
+    The dtype must be the action spec's (``float32``): a ``float64`` action would silently turn the
+    state, observations and rewards into ``float64``, an integer one is a bug; neither is cast.
     Returns the action clipped to [-1, 1] (the documented behaviour for out-of-range references).
     """
+    key = (name, "action")
     if not isinstance(action, torch.Tensor):
-        raise ValueError(f"action {name!r} must be a torch.Tensor, got {type(action).__name__}")
+        raise ValueError(f"action {key!r} must be a torch.Tensor, got {type(action).__name__}")
     if action.shape != expected:
         raise ValueError(
-            f"action {name!r} has shape {tuple(action.shape)}, expected {tuple(expected)} "
+            f"action {key!r} has shape {tuple(action.shape)}, expected {tuple(expected)} "
             "(batch..., agents, dim)"
         )
-    if not action.is_floating_point():
-        raise ValueError(f"action {name!r} must be a floating-point tensor, got {action.dtype}")
+    if action.dtype != dtype:
+        raise ValueError(
+            f"action {key!r} has dtype {action.dtype}, expected {dtype} (the action spec's "
+            f"dtype; actions are not cast): convert it with .to({dtype})"
+        )
     if torch.isnan(action).any():
-        raise ValueError(f"action {name!r} contains NaN")
+        raise ValueError(f"action {key!r} contains NaN")
     return action.clamp(-1.0, 1.0)
 
 
 def check_state(state: TensorDictBase, required: Mapping[str, LeafSpec], where: str) -> None:
-    """Raise a ``ValueError`` naming the missing key or the bad shape of a given ``state``."""
+    """Raise a ``ValueError`` naming the leaf and the rule when a given ``state`` is not valid.
+
+    Rules, from each leaf's :class:`LeafSpec`: the key is present, the shape is ``batch + shape``,
+    the dtype is the spec's, floats are finite, and values lie in ``[low, high]`` where the spec
+    has bounds. The value rules cost one host sync for all leaves together.
+    """
     if not isinstance(state, TensorDictBase):
         raise ValueError(f"{where}: 'state' must be a TensorDict, got {type(state).__name__}")
     missing = [k for k in required if k not in state.keys()]
@@ -163,14 +95,91 @@ def check_state(state: TensorDictBase, required: Mapping[str, LeafSpec], where: 
             f"{where}: state is missing key(s) {missing}; a state needs {sorted(required)}"
         )
     batch = state.batch_size
+    rules: list[tuple[str, str, torch.Tensor]] = []
     for key, leaf in required.items():
-        shape = tuple(state.get(key).shape)
+        value = state.get(key)
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(
+                f"{where}: state[{key!r}] must be a tensor, got {type(value).__name__}"
+            )
+        shape = tuple(value.shape)
         want = (*batch, *leaf.shape)
         if shape != want:
             raise ValueError(
                 f"{where}: state[{key!r}] has shape {shape}, expected {want} "
                 f"(batch {tuple(batch)} + {leaf.shape})"
             )
+        if value.dtype != leaf.dtype:
+            raise ValueError(
+                f"{where}: state[{key!r}] must have dtype {leaf.dtype}, got {value.dtype}"
+            )
+        if value.is_floating_point():
+            rules.append((key, "must be finite (no NaN / inf)", ~torch.isfinite(value)))
+        if leaf.low is not None:
+            rules.append((key, f"must be >= {leaf.low}", value < leaf.low))
+        if leaf.high is not None:
+            rules.append((key, f"must be <= {leaf.high}", value > leaf.high))
+    if not rules:
+        return
+    device = rules[0][2].device
+    flags = torch.stack([bad.any().to(device) for *_, bad in rules]).tolist()
+    for (key, rule, bad), flag in zip(rules, flags, strict=True):
+        if flag:
+            first = state.get(key)[bad].flatten()[0].item()
+            raise ValueError(
+                f"{where}: state[{key!r}] {rule}, got {first} ({int(bad.sum())} bad entries)"
+            )
+
+
+def check_config_fields(config: Any) -> None:
+    """Refuse a config field of the wrong type or a NaN / infinite number, naming field and value.
+
+    ``int`` fields take integers (not ``bool``, not ``2.5``, not ``"8"``), ``float`` fields take
+    finite real numbers (integers too), ``bool`` fields take booleans; other fields are checked by
+    the config itself.
+    """
+    owner = type(config).__name__
+    hints = typing.get_type_hints(type(config))
+    for f in fields(config):
+        value, hint = getattr(config, f.name), hints.get(f.name)
+        is_bool = isinstance(value, (bool, np.bool_))
+        if hint is bool:
+            ok, rule = is_bool, "a bool"
+        elif hint is int:
+            ok, rule = isinstance(value, numbers.Integral) and not is_bool, "an integer"
+        elif hint is float:
+            ok = isinstance(value, numbers.Real) and not is_bool and math.isfinite(value)
+            rule = "a finite number"
+        else:
+            continue
+        if not ok:
+            raise ValueError(
+                f"{owner}.{f.name} must be {rule}, got {value!r} ({type(value).__name__})"
+            )
+
+
+def check_sizes(where: str, per_env_bytes: int, table_bytes: int, reduce: str) -> None:
+    """Refuse sizes whose estimated tensors exceed :data:`MAX_ENV_BYTES` / :data:`MAX_TABLE_BYTES`.
+
+    Args:
+        where: the config, for the message.
+        per_env_bytes: estimate of one env's state + observation + step intermediates.
+        table_bytes: estimate of the scenario's fixed tables (built once, shared by all envs).
+        reduce: which fields to reduce, for the message.
+    """
+    mb = 2**20
+    if per_env_bytes > MAX_ENV_BYTES:
+        raise ValueError(
+            f"{where}: one env's state, observation and step intermediates would take about "
+            f"{per_env_bytes / mb:.4g} MB, above the limit of {MAX_ENV_BYTES / mb:.0f} MB per "
+            f"env (cimorl.envs._common.MAX_ENV_BYTES); reduce {reduce}"
+        )
+    if table_bytes > MAX_TABLE_BYTES:
+        raise ValueError(
+            f"{where}: the scenario's fixed pair tables would take about {table_bytes / mb:.4g} "
+            f"MB, above the limit of {MAX_TABLE_BYTES / mb:.0f} MB "
+            f"(cimorl.envs._common.MAX_TABLE_BYTES); reduce {reduce}"
+        )
 
 
 def config_from_kwargs(cls, kwargs: dict, where: str):
@@ -198,6 +207,11 @@ class Scenario(abc.ABC):
     state, so the TorchRL face, the PettingZoo face and the planners (which branch a batch of
     ``num_envs x samples`` states) all run the same arithmetic. Groups are TorchRL groups: one per
     team, each of ``group_size`` agents.
+
+    A step is split in two seams: :meth:`dynamics` (the motion: PD double integrator, step count)
+    and :meth:`events` (what the task makes of the motion: deliveries, destructions), with
+    ``step(state, actions) == events(state, dynamics(state, actions))``. A face that measures real
+    positions (a MAVLink swarm) calls :meth:`events` alone, which never needs the actions.
     """
 
     #: names of the TorchRL groups, in order
@@ -205,11 +219,28 @@ class Scenario(abc.ABC):
     #: number of agents in each group
     group_size: int
     #: number of objectives (size of the reward vector)
-    n_objectives: int
+    num_objectives: int
     #: spatial dimension (2 or 3)
     dim: int
     #: episode length (truncation)
     max_steps: int
+    #: import path of the modules-layer encoder a trained policy should use (a string: the envs
+    #: layer never imports cimorl.modules); ``None``: a flat encoder over all observation leaves
+    encoder: ClassVar[str | None] = None
+
+    @property
+    def objective_names(self) -> tuple[str, ...]:
+        """One display name per objective, in reward order (generic ``"objective k"`` here)."""
+        return tuple(f"objective {k + 1}" for k in range(self.num_objectives))
+
+    def regions(self, state: TensorDictBase) -> list[dict[str, Any]]:
+        """What a trajectory plot draws under the paths for ONE state (batch shape ``[]``).
+
+        Each region is a dict with ``center`` (a ``[dim]`` tensor), ``radius`` (float),
+        ``label`` (str) and ``kind`` (str). None by default.
+        """
+        check_single(state, f"{type(self).__name__}.regions")
+        return []
 
     @property
     @abc.abstractmethod
@@ -231,8 +262,20 @@ class Scenario(abc.ABC):
         """A batch of initial states."""
 
     @abc.abstractmethod
+    def dynamics(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]) -> TensorDict:
+        """The motion of one step: ``{"pos", "vel", "step_count"}`` after following the references.
+
+        ``actions`` holds each group's position references ``[*B, n, dim]`` (clipped to [-1, 1]).
+        """
+
+    @abc.abstractmethod
+    def events(self, state: TensorDictBase, moved: TensorDictBase) -> TensorDict:
+        """The next full state, from ``state`` and its motion ``moved`` (``pos``, ``vel``,
+        ``step_count``, as :meth:`dynamics` returns or a vehicle measures); no actions needed."""
+
     def step(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]) -> TensorDict:
-        """The next state for each group's position references ``[*B, n, dim]`` (clipped to [-1, 1])."""
+        """The next state: ``events(state, dynamics(state, actions))``."""
+        return self.events(state, self.dynamics(state, actions))
 
     @abc.abstractmethod
     def observe(self, state: TensorDictBase) -> dict[str, TensorDict]:
@@ -263,6 +306,42 @@ class Scenario(abc.ABC):
         new = self.step(state, actions)
         return (new, *self.outputs(state, new))
 
+    def observation_from_state(
+        self,
+        state: TensorDictBase,
+        *,
+        computed: tuple[Mapping[str, TensorDict], Mapping[str, torch.Tensor]] | None = None,
+    ) -> TensorDict:
+        """Everything a face writes for ``state`` except rewards, batch ``state.batch_size``.
+
+        Layout: ``{g: {"observation": ..., "adjacency": [*B, n, n], "mask": [*B, n] (scenarios
+        with an agent mask only)}}`` for each group ``g``, ``"state"`` (``state`` itself) and
+        ``"terminated"``, ``"truncated"``, ``"done"`` ``[*B, 1]``. The TorchRL face builds its
+        reset and step outputs with it, the PettingZoo face its observations, planners call it on
+        imagined states.
+
+        Args:
+            state: a state of any batch shape.
+            computed: ``(observe(state), adjacency(state))`` when the caller already has them
+                (the fused :meth:`transition`), so that nothing is computed twice.
+        """
+        obs, adj = computed if computed is not None else self.outputs(state, state)[:2]
+        mask = self.agent_mask(state)
+        batch = state.batch_size
+        out: dict[str, Any] = {}
+        for g in self.group_names:
+            group = {"observation": obs[g], "adjacency": adj[g]}
+            if mask is not None:
+                group["mask"] = mask[g]
+            out[g] = TensorDict(group, batch_size=(*batch, self.group_size))
+        terminated = self.terminated(state).unsqueeze(-1)
+        truncated = self.truncated(state).unsqueeze(-1)
+        out["state"] = state
+        out["terminated"] = terminated
+        out["truncated"] = truncated
+        out["done"] = terminated | truncated
+        return TensorDict(out, batch_size=batch, device=state.device)
+
     def truncated(self, state: TensorDictBase) -> torch.Tensor:
         """``[*B]`` bool: the episode reached ``max_steps``."""
         return state.get("step_count") >= self.max_steps
@@ -274,12 +353,20 @@ class Scenario(abc.ABC):
     def reward_bounds(self) -> tuple[list[float], list[float]]:
         """Per-objective (low, high) bounds of one step's reward, for ``reward_space``."""
         inf = float("inf")
-        return [-inf] * self.n_objectives, [inf] * self.n_objectives
+        return [-inf] * self.num_objectives, [inf] * self.num_objectives
+
+    def validate_state(self, state: TensorDictBase, where: str = "state") -> None:
+        """Raise a ``ValueError`` naming the leaf and the rule if ``state`` is not a valid state.
+
+        The faces call it on every given ``"state"``. The base rules come from
+        :attr:`state_leaves` (:func:`check_state`); a scenario adds its own by overriding.
+        """
+        check_state(state, self.state_leaves, where)
 
     def validate_actions(
         self, actions: Mapping[str, torch.Tensor], batch_shape: torch.Size
     ) -> dict[str, torch.Tensor]:
-        """Check every group's action (shape, NaN) and clip it to [-1, 1]."""
+        """Check every group's action (type, shape, ``float32`` dtype, NaN); clip it to [-1, 1]."""
         expected = torch.Size((*batch_shape, self.group_size, self.dim))
         out = {}
         for name in self.group_names:
@@ -287,3 +374,18 @@ class Scenario(abc.ABC):
                 raise ValueError(f"missing action for group {name!r}; groups: {self.group_names}")
             out[name] = check_action(name, actions[name], expected)
         return out
+
+
+def motion(moved: TensorDictBase, owner: str) -> tuple[torch.Tensor, ...]:
+    """``pos``, ``vel`` and ``step_count`` of ``moved``, or a ``ValueError`` naming the missing one."""
+    what = "the motion of the step, as dynamics() returns or a vehicle measures"
+    return tuple(require(moved, key, owner, what) for key in ("pos", "vel", "step_count"))
+
+
+def check_single(state: TensorDictBase, where: str) -> None:
+    """Raise a ``ValueError`` unless ``state`` is one state (batch shape ``[]``)."""
+    if tuple(state.batch_size) != ():
+        raise ValueError(
+            f"{where}: needs ONE state (batch shape []), got batch shape "
+            f"{tuple(state.batch_size)}; index a single env first (state[0])"
+        )

@@ -24,10 +24,11 @@ by all teams (self-play) sees the same *relative* layout from whichever team it 
 Only agents alive after the step receive a nonzero reward (a destroyed agent gets 0 from the step
 in which it is destroyed on).
 
-**Step.** Alive agents follow the PD double integrator (:class:`~cimorl.envs._common.PDDynamics`)
-towards their position reference; agents that are not alive do not move (position frozen,
-velocity 0, their actions ignored). Then, at the new positions, every alive agent with an alive
-opponent (any other team) closer than ``destroy_radius`` is destroyed; destruction is
+**Step** = ``events(state, dynamics(state, actions))``. ``dynamics``: alive agents follow the PD
+double integrator (:class:`~cimorl.envs._geometry.PDDynamics`) towards their position
+reference; agents that are not alive do not move (position frozen, velocity 0, their actions
+ignored). ``events``: at the new positions, every alive agent with an alive opponent (any other
+team) closer than ``destroy_radius`` is destroyed and stops (velocity 0); destruction is
 simultaneous, so both of a pair die (as do all agents of a cluster). Destroyed agents stay
 inactive for the rest of the episode: masked in the TorchRL face (``(group, "mask")``),
 terminated in the PettingZoo face, invisible to everyone and absent from the adjacency. The
@@ -53,7 +54,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -62,9 +63,12 @@ from cimorl.envs._common import (
     LeafSpec,
     PDDynamics,
     Scenario,
+    check_single,
+    motion,
     pairwise_distance,
     scenario_from,
 )
+from cimorl.envs.configs import AttackDefendConfig
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
 from cimorl.envs.torchrl_env import ScenarioEnv
 
@@ -76,77 +80,16 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class AttackDefendConfig:
-    """Sizes and constants of the multi-team attackers-defenders scenario (defaults: the paper's).
-
-    The home regions must not overlap (``2 home_distance sin(pi / T) > 2 home_radius``) and must
-    lie inside the box (``home_distance + home_radius <= 1``).
-    """
-
-    n_teams: int = 4  # T
-    n_agents: int = 5  # n, agents per team
-    dim: int = 2
-    max_steps: int = 250
-    sensing_radius: float = 1.0  # rho: who an agent sees
-    comm_range: float = 1.0  # who an agent hears (the adjacency S)
-    destroy_radius: float = 0.1  # R: opposing agents closer than this destroy each other
-    # home regions: centres on a circle, at angles 2 pi t / T
-    home_distance: float = 0.7
-    home_radius: float = 0.25
-    spawn_extent: float = 0.15  # agents start uniform in a cube of this half-side around home
-    # reward constants (Appendix)
-    rw_attack: float = 1.0  # rw_ik
-    rw_defence: float = 1.0  # -rw_is
-    rw_collision: float = 20.0  # -rw_i
-    collision_radius: float = 0.05
-    # dynamics (Appendix: 20 Hz, kp = 7, kd = 5)
-    kp: float = 7.0
-    kd: float = 5.0
-    dt: float = 0.05
-
-    def __post_init__(self) -> None:
-        if self.n_teams < 2:
-            raise ValueError(f"n_teams must be >= 2 (one opponent at least), got {self.n_teams}")
-        for name in ("n_agents", "max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.dim not in (2, 3):
-            raise ValueError(f"dim must be 2 or 3, got {self.dim}")
-        for name in (
-            "sensing_radius",
-            "comm_range",
-            "destroy_radius",
-            "home_distance",
-            "home_radius",
-            "spawn_extent",
-            "collision_radius",
-        ):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("rw_attack", "rw_defence", "rw_collision"):
-            if getattr(self, name) < 0:
-                raise ValueError(
-                    f"{name} must be >= 0 (the sign is fixed), got {getattr(self, name)}"
-                )
-        gap = 2.0 * self.home_distance * math.sin(math.pi / self.n_teams)
-        if gap <= 2.0 * self.home_radius:
-            raise ValueError(
-                "home regions overlap: neighbouring centres are 2 * home_distance * sin(pi / "
-                f"n_teams) = {gap:.4g} apart, which must exceed 2 * home_radius = "
-                f"{2.0 * self.home_radius:.4g}; increase home_distance or decrease home_radius"
-            )
-        if self.home_distance + self.home_radius > 1.0:
-            raise ValueError(
-                "home regions must lie inside the box [-1, 1]^dim: home_distance + home_radius = "
-                f"{self.home_distance + self.home_radius:.4g} > 1"
-            )
-
-
 class AttackDefendScenario(Scenario):
     """Pure batched functions of the multi-team attackers-defenders scenario.
 
     Groups ``team_0 .. team_{T-1}``, n agents each, K + 1 = T objectives (module docstring).
+
+    Objectives (:attr:`objective_names`): ``"attack team 1" .. "attack team T-1"``, then
+    ``"defence"``. Attack objective m (0-based index m, named ``"attack team {m + 1}"``) of team
+    s attacks its m-th opponent in the cyclic order, team ``o(s, m) = (s + 1 + m) % T``: for team
+    0 that is literally team m + 1, the name; for team s it is the team ``m + 1`` places further
+    counter-clockwise. :meth:`regions` gives the home regions.
 
     State (batch ``*B``): ``pos``/``vel`` [T, n, dim], ``alive`` [T, n] bool, ``home`` [T, dim]
     (home-region centres), ``step_count`` [] int64.
@@ -160,7 +103,13 @@ class AttackDefendScenario(Scenario):
         torch.Size([8, 5, 3, 5, 2])
         >>> scenario.reward(state, state)["team_1"].shape  # [*B, n, K + 1]
         torch.Size([8, 5, 4])
+        >>> scenario.objective_names
+        ('attack team 1', 'attack team 2', 'attack team 3', 'defence')
+        >>> [r["label"] for r in scenario.regions(state[0])][:2]
+        ['home of team 0', 'home of team 1']
     """
+
+    encoder = "cimorl.modules.encoders:AttackDefendEncoder"
 
     def __init__(self, config: AttackDefendConfig | None = None) -> None:
         self.config = config = config or AttackDefendConfig()
@@ -168,10 +117,10 @@ class AttackDefendScenario(Scenario):
         self.n_teams = t
         self.group_names = tuple(f"team_{s}" for s in range(t))
         self.group_size = n
-        self.n_objectives = t  # K + 1 with K = T - 1 opponents
+        self.num_objectives = t  # K + 1 with K = T - 1 opponents
         self.dim = config.dim
         self.max_steps = config.max_steps
-        self.dynamics = PDDynamics(kp=config.kp, kd=config.kd, dt=config.dt)
+        self.pd = PDDynamics(kp=config.kp, kd=config.kd, dt=config.dt)
         # opp[s, m] = o(s, m) = (s + 1 + m) % T: the cyclic opponent order  [T, T-1]
         self._opp = torch.tensor([[(s + 1 + m) % t for m in range(t - 1)] for s in range(t)])
         # safe-area slots of team s: its opponents in objective order, then itself  [T, T]
@@ -189,6 +138,25 @@ class AttackDefendScenario(Scenario):
         home[:, 0] = config.home_distance * torch.cos(angle)
         home[:, 1] = config.home_distance * torch.sin(angle)
         self._home = home.float()
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def objective_names(self) -> tuple[str, ...]:
+        """``("attack team 1", .., "attack team T-1", "defence")`` (cyclic order, class docstring)."""
+        return (*(f"attack team {m}" for m in range(1, self.n_teams)), "defence")
+
+    def regions(self, state: TensorDictBase) -> list[dict[str, Any]]:
+        """One home region per team of ONE state: centre ``home[t]``, radius ``home_radius``."""
+        check_single(state, f"{type(self).__name__}.regions")
+        return [
+            {
+                "center": center,
+                "radius": float(self.config.home_radius),
+                "label": f"home of team {t}",
+                "kind": "home",
+            }
+            for t, center in enumerate(state["home"].unbind(0))
+        ]
 
     # ------------------------------------------------------------------ specs
     @property
@@ -248,14 +216,46 @@ class AttackDefendScenario(Scenario):
             device=device,
         )
 
+    def dynamics(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]) -> TensorDict:
+        """PD motion of the alive agents; the others stay frozen (same position, zero velocity)."""
+        pos, vel, step_count = self._move(state, actions)
+        vel = torch.where(state["alive"].unsqueeze(-1), vel, torch.zeros_like(vel))
+        return TensorDict(
+            {"pos": pos, "vel": vel, "step_count": step_count},
+            batch_size=state.batch_size,
+            device=state.device,
+        )
+
+    def events(self, state: TensorDictBase, moved: TensorDictBase) -> TensorDict:
+        """Mutual destruction at the moved positions; the destroyed stop (zero velocity)."""
+        return self._events(state, *motion(moved, f"{type(self).__name__}.events"))
+
     def step(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]) -> TensorDict:
+        """``events(state, dynamics(state, actions))``, without building the motion TensorDict."""
+        return self._events(state, *self._move(state, actions))
+
+    def _move(
+        self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The motion as plain tensors ``(pos, vel, step_count)``; the dead agents' velocity is
+        left to :meth:`_events` (which zeroes it with the destroyed ones')."""
+        ref = torch.stack([actions[g] for g in self.group_names], -3).clamp(-1.0, 1.0)
+        live = state["alive"].unsqueeze(-1)  # [*B, T, n, 1]
+        pos, vel = self.pd(state["pos"], state["vel"], ref)  # [*B, T, n, d]
+        pos = torch.where(live, pos, state["pos"])
+        return pos, vel, state["step_count"] + 1
+
+    def _events(
+        self,
+        state: TensorDictBase,
+        pos: torch.Tensor,
+        vel: torch.Tensor,
+        step_count: torch.Tensor,
+    ) -> TensorDict:
+        """The next state: mutual destruction at ``pos``; dead and destroyed agents stop."""
         c = self.config
         t, n = c.n_teams, c.n_agents
-        ref = torch.stack([actions[g] for g in self.group_names], -3).clamp(-1.0, 1.0)
         alive = state["alive"]  # [*B, T, n]
-        live = alive.unsqueeze(-1)
-        pos, vel = self.dynamics(state["pos"], state["vel"], ref)  # [*B, T, n, d]
-        pos = torch.where(live, pos, state["pos"])
         # mutual destruction at the new positions, over all T * n agents at once
         flat = pos.flatten(-3, -2)  # [*B, T*n, d]
         dist = pairwise_distance(flat)  # [*B, T*n, T*n]
@@ -270,7 +270,7 @@ class AttackDefendScenario(Scenario):
                 "vel": vel,
                 "alive": alive,
                 "home": state["home"],
-                "step_count": state["step_count"] + 1,
+                "step_count": step_count,
             },
             batch_size=state.batch_size,
             device=state.device,
@@ -468,6 +468,9 @@ class AttackDefendParallelEnv(ScenarioParallelEnv):
         flatten: bool = True,
         device: str = "cpu",
         config: AttackDefendConfig | None = None,
+        keep_inactive: bool = False,
         **options,
     ) -> None:
-        super().__init__(_scenario(config, options, type(self).__name__), flatten, device)
+        super().__init__(
+            _scenario(config, options, type(self).__name__), flatten, device, keep_inactive
+        )

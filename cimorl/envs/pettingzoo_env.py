@@ -9,11 +9,11 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
-from cimorl.envs._common import LeafSpec, Scenario, check_state
+from cimorl.envs._common import LeafSpec, Scenario
 
 __all__ = ["MOPettingZooWrapper", "ScenarioParallelEnv"]
 
@@ -41,16 +41,39 @@ class ScenarioParallelEnv(ParallelEnv):
     in the order of ``observation_layout()`` (a ``name -> slice`` map), each flattened C-order,
     booleans as 0/1. ``flatten=False`` gives the structured ``Dict`` form instead.
 
-    Agents that drop out (destroyed in attacker-defender) are terminated and leave ``agents``.
-    ``reset(options={"state": td})`` continues from a given privileged state (batch ``[1]``).
+    Agents that drop out (destroyed in attacker-defender) are terminated and leave ``agents``
+    (PettingZoo's rule; ``parallel_api_test`` passes). ``keep_inactive=True`` keeps them in
+    ``agents`` instead, inactive: zero observation, zero reward, their termination flag set at
+    every step after destruction, their actions ignored (and not checked). Use it only for
+    third-party PettingZoo wrappers that index every possible agent at every step (e.g. MOMAland's
+    ``NormalizeReward``); it breaks PettingZoo's "terminated agents leave" rule, so leave it off
+    for TorchRL (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
+
+    ``reset(options={"state": td})`` continues from a given privileged state (batch ``[1]``),
+    checked by :meth:`~cimorl.envs._common.Scenario.validate_state`. Observations are built by
+    :meth:`~cimorl.envs._common.Scenario.observation_from_state`, as in the TorchRL face. Actions
+    are numpy arrays cast to ``float32`` (gymnasium's ``Box`` convention).
+
+    Args:
+        scenario: the scenario core.
+        flatten: flat ``Box`` observations (``True``) or the structured ``Dict``.
+        device: where the core computes.
+        keep_inactive: keep removed agents in ``agents`` (above).
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "cimorl_scenario_v0"}
 
-    def __init__(self, scenario: Scenario, flatten: bool = True, device: str = "cpu") -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        flatten: bool = True,
+        device: str = "cpu",
+        keep_inactive: bool = False,
+    ) -> None:
         super().__init__()
         self.scenario = scenario
         self.flatten = flatten
+        self.keep_inactive = keep_inactive
         self.device = torch.device(device)
         self._generator = torch.Generator(device=self.device)
         # OS entropy, not torch's global RNG: building an env must not change other draws;
@@ -93,6 +116,7 @@ class ScenarioParallelEnv(ParallelEnv):
         )
         self.reward_spaces = {a: reward_space for a in self.possible_agents}
         self._state: TensorDict | None = None
+        self._active: set[str] = set()
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Space:
@@ -114,13 +138,18 @@ class ScenarioParallelEnv(ParallelEnv):
         """The privileged simulator state, batch ``[1]`` (what the TorchRL face calls ``"state"``)."""
         return self._state
 
+    @property
+    def generator(self) -> torch.Generator:
+        """The env's own generator (``reset(seed=...)`` re-seeds it)."""
+        return self._generator
+
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._generator.manual_seed(seed)
         given = (options or {}).get("state")
         if given is not None:
-            check_state(given, self.scenario.state_leaves, f"{type(self).__name__}.reset")
+            self.scenario.validate_state(given, f"{type(self).__name__}.reset")
             if tuple(given.batch_size) != (1,):
                 raise ValueError(
                     f"reset: options['state'] has batch size {tuple(given.batch_size)}, expected (1,)"
@@ -129,8 +158,12 @@ class ScenarioParallelEnv(ParallelEnv):
         else:
             state = self.scenario.reset((1,), self._generator, self.device)
         self._state = state
-        self.agents = self._alive_agents(state)
-        obs = self._observations(state)
+        view = self.scenario.observation_from_state(state)
+        self._active = set(self._alive_agents(view))
+        self.agents = list(self.possible_agents) if self.keep_inactive else self._alive_agents(view)
+        obs = self._observations(view)
+        if self.keep_inactive:
+            obs = {a: o if a in self._active else _zeros_like(o) for a, o in obs.items()}
         return obs, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
@@ -142,6 +175,8 @@ class ScenarioParallelEnv(ParallelEnv):
             raise ValueError(f"actions for unknown agent(s) {sorted(unknown)}")
         act = {g: torch.zeros(1, sc.group_size, sc.dim, device=self.device) for g in sc.group_names}
         for agent, a in actions.items():
+            if self.keep_inactive and agent not in self._active:
+                continue  # an inactive agent's action is ignored
             g, i = self._agent_index[agent]
             a = torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)
             if a.shape != (sc.dim,):
@@ -150,20 +185,28 @@ class ScenarioParallelEnv(ParallelEnv):
                 )
             act[g][0, i] = a
         act = sc.validate_actions(act, torch.Size([1]))
-        prev, state = self._state, sc.step(self._state, act)
+        state, obs_g, adj_g, rew_g = sc.transition(self._state, act)
         self._state = state
-        rewards = {g: r[0].cpu().numpy() for g, r in sc.reward(prev, state).items()}
+        view = sc.observation_from_state(state, computed=(obs_g, adj_g))
+        rewards = {g: r[0].cpu().numpy() for g, r in rew_g.items()}
         acting = self.agents
-        ended = bool(sc.terminated(state)[0] | sc.truncated(state)[0])
-        truncated = bool(sc.truncated(state)[0])
-        alive = set(self._alive_agents(state))
-        obs = self._observations(state)
+        ended = bool(view["done"][0, 0])
+        truncated = bool(view["truncated"][0, 0])
+        alive = set(self._alive_agents(view))
+        obs = self._observations(view)
         obs = {a: obs[a] for a in acting}
         rew = {a: rewards[self._agent_index[a][0]][self._agent_index[a][1]] for a in acting}
+        if self.keep_inactive:  # exact zeros for whoever is out of play
+            obs = {a: o if a in alive else _zeros_like(o) for a, o in obs.items()}
+            rew = {a: r if a in alive else np.zeros_like(r) for a, r in rew.items()}
         terminations = {a: (ended and not truncated) or a not in alive for a in acting}
         truncations = {a: truncated for a in acting}
         infos = {a: {} for a in acting}
-        self.agents = [] if ended else [a for a in acting if a in alive]
+        self._active = alive
+        if ended:
+            self.agents = []
+        elif not self.keep_inactive:
+            self.agents = [a for a in acting if a in alive]
         return obs, rew, terminations, truncations, infos
 
     def render(self) -> None:
@@ -174,18 +217,18 @@ class ScenarioParallelEnv(ParallelEnv):
         return None
 
     # ------------------------------------------------------------------ helpers
-    def _alive_agents(self, state: TensorDict) -> list[str]:
-        mask = self.scenario.agent_mask(state)
-        if mask is None:
+    def _alive_agents(self, view: TensorDict) -> list[str]:
+        """Agents in play in ``view`` (an ``observation_from_state`` output, batch ``[1]``)."""
+        groups = self.scenario.group_names
+        if (groups[0], "mask") not in view.keys(include_nested=True):
             return list(self.possible_agents)
-        mask = {g: m[0].cpu() for g, m in mask.items()}
+        mask = {g: view[g, "mask"][0].cpu() for g in groups}
         return [a for a, (g, i) in self._agent_index.items() if bool(mask[g][i])]
 
-    def _observations(self, state: TensorDict) -> dict[str, Any]:
-        obs = self.scenario.observe(state)
+    def _observations(self, view: TensorDict) -> dict[str, Any]:
         out = {}
         for g in self.scenario.group_names:
-            group = obs[g][0]  # [n, ...]
+            group = view[g, "observation"][0]  # [n, ...]
             if self.flatten:
                 flat = (
                     torch.cat(
@@ -207,6 +250,13 @@ class ScenarioParallelEnv(ParallelEnv):
                         }
                     )
         return out
+
+
+def _zeros_like(obs: Any) -> Any:
+    """A zero observation of the same structure (flat array or nested dict of arrays)."""
+    if isinstance(obs, dict):
+        return {k: _zeros_like(v) for k, v in obs.items()}
+    return np.zeros_like(obs)
 
 
 def _nested_dict_space(leaves: dict[str, LeafSpec]) -> spaces.Dict:
@@ -243,7 +293,26 @@ class MOPettingZooWrapper(PettingZooWrapper):
     TorchRL 0.15 hard-codes each group's reward spec to ``(n_agents, 1)``. This subclass takes the
     shape from ``env.reward_space(agent)`` (MOMAland's API) so that a group's reward is
     ``[n_agents, K]``; an env without ``reward_space`` keeps the ``(n_agents, 1)`` reward, so
-    single-objective PettingZoo envs work unchanged. Everything else is ``PettingZooWrapper``'s.
+    single-objective PettingZoo envs work unchanged.
+
+    Two more differences from ``PettingZooWrapper``:
+
+    * every reward received is checked against ``reward_space(agent).shape``: a reward of another
+      shape (e.g. a scalar from a wrapper in front of a K-objective env, which TorchRL would
+      silently broadcast into all K entries) raises a ``ValueError`` naming the agent and both
+      shapes. Envs without ``reward_space`` may return a scalar or a ``(1,)`` reward.
+    * ``done_on_any`` defaults to ``False`` when ``use_mask=True``: envs that remove agents (an
+      agent destroyed in attacker-defender is terminated) end the TorchRL episode when every agent
+      is done, as the env itself does, not when the first one is removed (TorchRL's default for
+      parallel envs). Without ``use_mask`` TorchRL's default (``True`` for parallel envs) stays;
+      an explicit ``done_on_any`` always wins.
+
+    Args:
+        env: the PettingZoo env.
+        use_mask: write ``(group, "mask")`` for agents out of play (needed when agents leave).
+        done_on_any: end the episode when any agent is done (``True``) or when all are
+            (``False``); ``None``: ``not use_mask`` for parallel envs (above).
+        **kwargs: the other arguments of ``PettingZooWrapper`` (``seed``, ``group_map``, ...).
 
     Examples:
         >>> from cimorl.envs import ResourceAssignmentParallelEnv
@@ -251,6 +320,19 @@ class MOPettingZooWrapper(PettingZooWrapper):
         >>> env.reward_spec["agents", "reward"].shape
         torch.Size([5, 6])
     """
+
+    def __init__(
+        self,
+        env: Any = None,
+        *,
+        use_mask: bool = False,
+        done_on_any: bool | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if done_on_any is None and use_mask:
+            done_on_any = False
+        self._reward_shapes: dict[str, tuple[int, ...]] = {}
+        super().__init__(env, use_mask=use_mask, done_on_any=done_on_any, **kwargs)
 
     def _make_group_specs(self, group_name: str, agent_names: list[str]):
         obs, act, reward, done = super()._make_group_specs(group_name, agent_names)
@@ -265,6 +347,34 @@ class MOPettingZooWrapper(PettingZooWrapper):
             shape=torch.Size((len(agent_names), *shape)), device=self.device, dtype=torch.float32
         )
         return obs, act, reward, done
+
+    def _step_parallel(self, tensordict: TensorDictBase) -> tuple[dict, dict, dict, dict, dict]:
+        out = super()._step_parallel(tensordict)
+        self._check_rewards(out[1])
+        return out
+
+    def _check_rewards(self, rewards: dict[str, Any]) -> None:
+        """Raise a ``ValueError`` on a reward whose shape is not its agent's reward shape."""
+        for agent, value in rewards.items():
+            got = tuple(np.shape(value))
+            want = self._reward_shapes.get(agent)
+            if want is None:
+                want = self._reward_shapes[agent] = self._declared_reward_shape(agent)
+            if got == want or (want == () and got in ((), (1,))):
+                continue
+            where = f"reward_space({agent!r}).shape" if want else "a scalar or (1,)"
+            raise ValueError(
+                f"{type(self).__name__}: the reward of agent {agent!r} has shape {got}, expected "
+                f"{want or (1,)} ({where}); a wrapper in front of a multi-objective env must "
+                "keep its vector rewards"
+            )
+
+    def _declared_reward_shape(self, agent: str) -> tuple[int, ...]:
+        """``reward_space(agent).shape``, or ``()`` for envs without a vector reward space."""
+        reward_space = getattr(self._env, "reward_space", None)
+        if reward_space is None:
+            return ()
+        return tuple(getattr(reward_space(agent), "shape", None) or ())
 
     def _reward_shape(self, agent: str) -> tuple[int, ...]:
         reward_space = getattr(self._env, "reward_space", None)

@@ -18,7 +18,7 @@ The paper's team-size figure calls connectivity "objective 6" with K = 4: it cou
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -29,8 +29,11 @@ from cimorl.envs._common import (
     PairSum,
     PDDynamics,
     Scenario,
+    check_single,
+    motion,
     scenario_from,
 )
+from cimorl.envs.configs import ResourceAssignmentConfig
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
 from cimorl.envs.torchrl_env import ScenarioEnv
 
@@ -40,87 +43,6 @@ __all__ = [
     "ResourceAssignmentParallelEnv",
     "ResourceAssignmentScenario",
 ]
-
-
-@dataclass(frozen=True)
-class ResourceAssignmentConfig:
-    """Sizes and constants of the multi-resource assignment scenario (defaults: the paper's).
-
-    Supplies and demands are either given (``supply`` [N][r], ``demand`` [K][r], fixed for every
-    episode) or drawn at each reset: every agent carries ``randint(0, max_supply]`` units of one
-    random type (at least one unit), every unit is owed to a random consumer, and each consumer
-    demands ``randint(0, extra_demand)`` more units of each type, so total supply <= total demand
-    per type by construction.
-    """
-
-    n_agents: int = 5
-    n_resources: int = 3
-    n_consumers: int = 4
-    dim: int = 2
-    max_steps: int = 250
-    sensing_radius: float = 1.0  # rho: who an agent sees
-    comm_range: float = 1.0  # who an agent hears (the adjacency S)
-    # reward constants (Appendix)
-    rw_delivery: float = 15.0  # RW_ik
-    consumer_radius: float = 0.2  # R_k
-    beta: float = 0.1
-    rw_collision: float = 15.0  # RW_cl
-    collision_radius: float = 0.05  # R_cl
-    gamma_collision: float = 0.1  # gamma_cl
-    rw_connectivity: float = 0.4  # RW_co
-    # episode generation
-    supply: tuple[tuple[int, ...], ...] | None = None
-    demand: tuple[tuple[int, ...], ...] | None = None
-    max_supply: int = 1
-    extra_demand: int = 1
-    spawn_extent: float = 0.5  # agents start uniform in [-spawn_extent, spawn_extent]^dim
-    consumer_extent: float = 0.8  # consumers sit uniform in [-consumer_extent, consumer_extent]^dim
-    sd_eps: float = 1e-6  # epsilon of sd_ik
-    terminate_on_completion: bool = False  # end the episode once nothing deliverable is left
-    # dynamics (Appendix: 20 Hz, kp = 7, kd = 5)
-    kp: float = 7.0
-    kd: float = 5.0
-    dt: float = 0.05
-
-    def __post_init__(self) -> None:
-        for name in ("n_agents", "n_resources", "n_consumers", "max_steps", "max_supply"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_agents < 2:
-            raise ValueError(
-                f"n_agents must be >= 2 (collision and connectivity), got {self.n_agents}"
-            )
-        if self.dim not in (2, 3):
-            raise ValueError(f"dim must be 2 or 3, got {self.dim}")
-        if self.extra_demand < 0:
-            raise ValueError(f"extra_demand must be >= 0, got {self.extra_demand}")
-        for name in ("sensing_radius", "comm_range", "consumer_radius", "collision_radius"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if (self.supply is None) != (self.demand is None):
-            raise ValueError("give both 'supply' and 'demand', or neither (then they are drawn)")
-        if self.supply is not None:
-            so = torch.tensor(self.supply, dtype=torch.int64)
-            de = torch.tensor(self.demand, dtype=torch.int64)
-            if so.shape != (self.n_agents, self.n_resources):
-                raise ValueError(
-                    f"supply has shape {tuple(so.shape)}, expected (n_agents, n_resources) = "
-                    f"({self.n_agents}, {self.n_resources})"
-                )
-            if de.shape != (self.n_consumers, self.n_resources):
-                raise ValueError(
-                    f"demand has shape {tuple(de.shape)}, expected (n_consumers, n_resources) = "
-                    f"({self.n_consumers}, {self.n_resources})"
-                )
-            if (so < 0).any() or (de < 0).any():
-                raise ValueError("supply and demand must be non-negative integers")
-            total_so, total_de = so.sum(0), de.sum(0)
-            if (total_so > total_de).any():
-                raise ValueError(
-                    "total supply must not exceed total demand for any resource type (the paper's "
-                    f"assumption for a unique allocation): supply per type {total_so.tolist()} > "
-                    f"demand per type {total_de.tolist()}"
-                )
 
 
 class ResourceAssignmentScenario(Scenario):
@@ -136,23 +58,36 @@ class ResourceAssignmentScenario(Scenario):
     p_i - p_j (zero where masked), ``teammates/mask`` [N-1] bool (j within ``sensing_radius``);
     teammate slots list the other agents in index order.
 
+    Objectives (:attr:`objective_names`): ``"consumer 1" .. "consumer K"``, ``"collision"``,
+    ``"connectivity"``; :meth:`regions` gives the consumers' delivery discs.
+
     Examples:
         >>> scenario = ResourceAssignmentScenario(ResourceAssignmentConfig())
         >>> state = scenario.reset((8,), torch.Generator().manual_seed(0))
         >>> state = scenario.step(state, {"agents": torch.zeros(8, 5, 2)})
         >>> scenario.observe(state)["agents"]["consumers", "rel_pos"].shape
         torch.Size([8, 5, 4, 2])
+        >>> moved = scenario.dynamics(state, {"agents": torch.zeros(8, 5, 2)})  # motion only
+        >>> sorted(moved.keys())
+        ['pos', 'step_count', 'vel']
+        >>> scenario.events(state, moved)["supply"].shape  # deliveries at the moved positions
+        torch.Size([8, 5, 3])
+        >>> scenario.observation_from_state(state)["agents", "adjacency"].shape
+        torch.Size([8, 5, 5])
+        >>> scenario.objective_names[-2:]
+        ('collision', 'connectivity')
     """
 
     group_names = ("agents",)
+    encoder = "cimorl.modules.encoders:ResourceEncoder"
 
     def __init__(self, config: ResourceAssignmentConfig | None = None) -> None:
         self.config = config = config or ResourceAssignmentConfig()
         self.group_size = config.n_agents
-        self.n_objectives = config.n_consumers + 2
+        self.num_objectives = config.n_consumers + 2
         self.dim = config.dim
         self.max_steps = config.max_steps
-        self.dynamics = PDDynamics(kp=config.kp, kd=config.kd, dt=config.dt)
+        self.pd = PDDynamics(kp=config.kp, kd=config.kd, dt=config.dt)
         n, k = config.n_agents, config.n_consumers
         # teammate slots: agent i's slot s holds j = others[i, s], the agents j != i in order
         others = torch.tensor([[j for j in range(n) if j != i] for i in range(n)])
@@ -173,6 +108,26 @@ class ResourceAssignmentScenario(Scenario):
             n + k,
             config.n_resources,
         )
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def objective_names(self) -> tuple[str, ...]:
+        """``("consumer 1", .., "consumer K", "collision", "connectivity")``."""
+        consumers = tuple(f"consumer {k + 1}" for k in range(self.config.n_consumers))
+        return (*consumers, "collision", "connectivity")
+
+    def regions(self, state: TensorDictBase) -> list[dict[str, Any]]:
+        """One delivery disc per consumer of ONE state: ``consumer_pos[k]``, radius ``R_k``."""
+        check_single(state, f"{type(self).__name__}.regions")
+        return [
+            {
+                "center": center,
+                "radius": float(self.config.consumer_radius),
+                "label": f"consumer {k + 1}",
+                "kind": "consumer",
+            }
+            for k, center in enumerate(state["consumer_pos"].unbind(0))
+        ]
 
     # ------------------------------------------------------------------ specs
     @property
@@ -253,8 +208,22 @@ class ResourceAssignmentScenario(Scenario):
             device=device,
         )
 
+    def dynamics(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]) -> TensorDict:
+        """PD motion towards ``actions["agents"]``: ``pos``, ``vel``, ``step_count``."""
+        pos, vel, step_count = self._move(state, actions)
+        return TensorDict(
+            {"pos": pos, "vel": vel, "step_count": step_count},
+            batch_size=state.batch_size,
+            device=state.device,
+        )
+
+    def events(self, state: TensorDictBase, moved: TensorDictBase) -> TensorDict:
+        """Deliveries at the moved positions: supply, demand and ``delivered`` updated."""
+        return self._events(state, *motion(moved, f"{type(self).__name__}.events"))[0]
+
     def step(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]) -> TensorDict:
-        return self._advance(state, actions)[0]
+        """``events(state, dynamics(state, actions))``, without building the motion TensorDict."""
+        return self._events(state, *self._move(state, actions))[0]
 
     def adjacency(self, state: TensorDictBase) -> dict[str, torch.Tensor]:
         _, dist = self._teammates(state["pos"])
@@ -281,12 +250,25 @@ class ResourceAssignmentScenario(Scenario):
 
     def transition(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]):
         """``step`` then ``outputs`` in one pass (what the faces call): each quantity once."""
-        new, match, rel, dist = self._advance(state, actions)
+        new, match, rel, dist = self._events(state, *self._move(state, actions))
         return (new, *self._outputs(state, new, match, rel, dist))
 
-    def _advance(self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]):
+    def _move(
+        self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The motion of :meth:`dynamics` as plain tensors ``(pos, vel, step_count)``."""
+        pos, vel = self.pd(state["pos"], state["vel"], actions["agents"].clamp(-1.0, 1.0))
+        return pos, vel, state["step_count"] + 1
+
+    def _events(
+        self,
+        state: TensorDictBase,
+        pos: torch.Tensor,
+        vel: torch.Tensor,
+        step_count: torch.Tensor,
+    ) -> tuple[TensorDict, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The next state, and the matches / consumer geometry that the outputs reuse."""
         c = self.config
-        pos, vel = self.dynamics(state["pos"], state["vel"], actions["agents"].clamp(-1.0, 1.0))
         supply, demand, ds = state["supply"], state["demand"], state["consumer_pos"]
         rel, dist = self._consumer_geometry(pos, ds)  # [*B, N, K, d], [*B, N, K]
         # an agent delivers to the nearest consumer within R_k that still demands what it carries
@@ -302,7 +284,7 @@ class ResourceAssignmentScenario(Scenario):
                 "demand": new_demand,
                 "consumer_pos": ds,
                 "delivered": delivered,
-                "step_count": state["step_count"] + 1,
+                "step_count": step_count,
             },
             batch_size=state.batch_size,
             device=state.device,
@@ -468,6 +450,9 @@ class ResourceAssignmentParallelEnv(ScenarioParallelEnv):
         flatten: bool = True,
         device: str = "cpu",
         config: ResourceAssignmentConfig | None = None,
+        keep_inactive: bool = False,
         **options,
     ) -> None:
-        super().__init__(_scenario(config, options, type(self).__name__), flatten, device)
+        super().__init__(
+            _scenario(config, options, type(self).__name__), flatten, device, keep_inactive
+        )

@@ -7,7 +7,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from cimorl.envs._common import LeafSpec, Scenario, check_state
+from cimorl.envs._common import LeafSpec, Scenario
 
 __all__ = ["ScenarioEnv"]
 
@@ -38,22 +38,27 @@ class ScenarioEnv(EnvBase):
 
     Keys (DESIGN §3), for each group ``g`` of ``n`` agents and ``K`` objectives:
     ``(g, "observation", ...)`` ``[num_envs, n, ...]``, ``(g, "adjacency")`` ``[num_envs, n, n]``
-    bool, ``(g, "action")`` ``[num_envs, n, dim]`` in [-1, 1] (outside values are clipped, NaN or a
-    wrong shape raise), ``(g, "reward")`` ``[num_envs, n, K]``; ``"state"`` the privileged simulator
-    state (for experts only); ``"done"``/``"terminated"``/``"truncated"`` ``[num_envs, 1]``.
-    Scenarios where agents can drop out also write ``(g, "mask")`` ``[num_envs, n]``.
+    bool, ``(g, "action")`` ``[num_envs, n, dim]`` ``float32`` in [-1, 1] (outside values are
+    clipped; NaN, a wrong shape or another dtype, ``float64`` and integers included, raise a
+    ``ValueError``: actions are never cast), ``(g, "reward")`` ``[num_envs, n, K]``; ``"state"``
+    the privileged simulator state (for experts only); ``"done"``/``"terminated"``/``"truncated"``
+    ``[num_envs, 1]``. Scenarios where agents can drop out also write ``(g, "mask")``
+    ``[num_envs, n]``. Every output but the rewards is
+    :meth:`~cimorl.envs._common.Scenario.observation_from_state` of the new state.
 
     ``reset`` accepts a TensorDict holding a ``"state"`` and continues from it exactly (planners
-    branch this way); envs whose given state has already ended (terminated or truncated) start a
-    new episode instead, which is what a collector's reset after ``done`` needs. With
-    ``"_reset"``, only the flagged envs are touched.
+    branch this way) after :meth:`~cimorl.envs._common.Scenario.validate_state` (keys, shapes,
+    dtypes, finite values, bounds: a ``ValueError`` names the leaf and the rule); envs whose given
+    state has already ended (terminated or truncated) start a new episode instead, which is what
+    a collector's reset after ``done`` needs. With ``"_reset"``, only the flagged envs are touched.
 
     Args:
         scenario: the scenario core.
         num_envs: number of parallel environments (the batch size).
         device: where every tensor lives.
-        seed: optional seed of the env's own generator.
-        validate_actions: check action shapes and NaN at every step (one host sync on GPU).
+        seed: optional seed of the env's own generator (:attr:`generator`).
+        validate_actions: check action shapes, dtypes and NaN at every step (one host sync on
+            GPU); with ``False`` nothing is checked.
     """
 
     def __init__(
@@ -78,7 +83,7 @@ class ScenarioEnv(EnvBase):
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
         sc, b, dev = self.scenario, (self.num_envs,), self.device
-        n, k, d = sc.group_size, sc.n_objectives, sc.dim
+        n, k, d = sc.group_size, sc.num_objectives, sc.dim
         obs, act, rew = (
             Composite(shape=b, device=dev),
             Composite(shape=b, device=dev),
@@ -98,7 +103,9 @@ class ScenarioEnv(EnvBase):
                 group_obs["mask"] = Binary(n=n, shape=(*b, n), dtype=torch.bool, device=dev)
             obs[g] = group_obs
             act[g] = Composite(
-                action=Bounded(-1.0, 1.0, shape=(*b, n, d), device=dev), shape=(*b, n), device=dev
+                action=Bounded(-1.0, 1.0, shape=(*b, n, d), dtype=torch.float32, device=dev),
+                shape=(*b, n),
+                device=dev,
             )
             rew[g] = Composite(
                 reward=Unbounded(shape=(*b, n, k), device=dev), shape=(*b, n), device=dev
@@ -122,6 +129,11 @@ class ScenarioEnv(EnvBase):
         n = self.scenario.group_size
         return {g: [f"{g}_{i}" for i in range(n)] for g in self.scenario.group_names}
 
+    @property
+    def generator(self) -> torch.Generator:
+        """The env's own generator: every reset draw comes from it (checkpoints save its state)."""
+        return self._generator
+
     # ------------------------------------------------------------------ core
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(_fresh_seed() if seed is None else seed)
@@ -130,7 +142,7 @@ class ScenarioEnv(EnvBase):
         sc = self.scenario
         given = tensordict.get("state", None) if tensordict is not None else None
         if given is not None:
-            check_state(given, sc.state_leaves, f"{type(self).__name__}.reset")
+            sc.validate_state(given, f"{type(self).__name__}.reset")
             if given.batch_size != self.batch_size:
                 raise ValueError(
                     f"reset: 'state' has batch size {tuple(given.batch_size)}, expected "
@@ -152,7 +164,7 @@ class ScenarioEnv(EnvBase):
                 lambda old, new: torch.where(_bcast(keep, old), old, new), fresh
             )
         self._state = fresh
-        return self._output(fresh, fresh, with_reward=False)
+        return self._on_device(sc.observation_from_state(fresh))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         sc = self.scenario
@@ -162,31 +174,16 @@ class ScenarioEnv(EnvBase):
         prev = self._state
         if prev is None:
             raise RuntimeError("step() called before reset()")
-        state, *computed = sc.transition(prev, actions)
+        state, obs, adj, rew = sc.transition(prev, actions)
         self._state = state
-        return self._output(prev, state, with_reward=True, computed=computed)
-
-    def _output(
-        self, prev: TensorDict, state: TensorDict, with_reward: bool, computed=None
-    ) -> TensorDict:
-        sc = self.scenario
-        obs, adj, rew = computed if computed is not None else sc.outputs(prev, state)
-        mask = sc.agent_mask(state)
-        out = {}
+        out = sc.observation_from_state(state, computed=(obs, adj))
         for g in sc.group_names:
-            group = {"observation": obs[g], "adjacency": adj[g]}
-            if with_reward:
-                group["reward"] = rew[g]
-            if mask is not None:
-                group["mask"] = mask[g]
-            out[g] = TensorDict(group, batch_size=(*self.batch_size, sc.group_size))
-        terminated = sc.terminated(state).unsqueeze(-1)
-        truncated = sc.truncated(state).unsqueeze(-1)
-        out["state"] = state
-        out["terminated"] = terminated
-        out["truncated"] = truncated
-        out["done"] = terminated | truncated
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+            out.set((g, "reward"), rew[g])
+        return self._on_device(out)
+
+    def _on_device(self, out: TensorDict) -> TensorDict:
+        """``out`` on the env's device (a scenario may build device-less TensorDicts)."""
+        return out if out.device == self.device else out.to(self.device)
 
     @property
     def state(self) -> TensorDict | None:

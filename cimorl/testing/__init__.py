@@ -1,14 +1,45 @@
-"""Small envs for tests and examples: third-party-style PettingZoo envs, single and multi-objective."""
+"""Small envs and helpers for tests and examples: third-party-style PettingZoo envs, seeded
+actions from an action spec, exact TensorDict comparison."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
+import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded
+from torchrl.envs import EnvBase
 
-__all__ = ["ChaseParallelEnv"]
+__all__ = ["ChaseParallelEnv", "assert_tensordicts_equal", "seeded_actions"]
+
+
+def seeded_actions(env: EnvBase, generator: torch.Generator) -> TensorDict:
+    """Uniform actions for every leaf of ``env.full_action_spec``, drawn from ``generator``.
+
+    Bounded leaves are uniform between their bounds (with the spec's dtype); other leaves are the
+    spec's zero. Unlike ``spec.rand()`` this never touches torch's global RNG, so two envs stepped
+    with the same generator seed get the same actions.
+    """
+    spec = env.full_action_spec
+    out = spec.zero()
+    for key in spec.keys(True, True):
+        leaf = spec[key]
+        if isinstance(leaf, Bounded):
+            u = torch.rand(leaf.shape, generator=generator).to(leaf.device, leaf.dtype)
+            out.set(key, leaf.space.low + u * (leaf.space.high - leaf.space.low))
+    return out
+
+
+def assert_tensordicts_equal(a: TensorDictBase, b: TensorDictBase, what: str = "") -> None:
+    """Same keys and bit-for-bit equal leaves (``torch.equal``), else an ``AssertionError``."""
+    keys_a, keys_b = set(a.keys(True, True)), set(b.keys(True, True))
+    assert keys_a == keys_b, f"{what}: keys differ: {sorted(map(str, keys_a ^ keys_b))}"
+    for key in keys_a:
+        x, y = a.get(key), b.get(key)
+        assert x.dtype == y.dtype and torch.equal(x, y), f"{what}: {key!r} differs"
 
 
 class ChaseParallelEnv(ParallelEnv):
