@@ -1,17 +1,23 @@
-"""Tests of cimorl.metrics: hypervolume, sparsity, spacing, diversity, utility, fronts."""
+"""Tests of cimorl.metrics (indicators.py, fronts.py): hypervolume, sparsity, spacing, diversity,
+utility, fronts. The hypervolume is checked against an exact inclusion–exclusion written here, not
+against another library (pymoo >= 0.6.2 computes it with moocore, which cimorl uses)."""
 
 from __future__ import annotations
 
 import doctest
+import itertools
 import json
 import math
 
 import numpy as np
 import pytest
 import torch
-from pymoo.indicators.hv import HV
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-import cimorl.metrics as metrics
+import cimorl.metrics
+import cimorl.metrics.fronts
+import cimorl.metrics.indicators
 from cimorl.metrics import (
     cardinality,
     diversity,
@@ -28,8 +34,11 @@ from cimorl.metrics import (
 )
 
 
-def test_doctests():
-    result = doctest.testmod(metrics, optionflags=doctest.NORMALIZE_WHITESPACE)
+@pytest.mark.parametrize(
+    "module", [cimorl.metrics, cimorl.metrics.fronts, cimorl.metrics.indicators]
+)
+def test_doctests(module):
+    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
 
 
@@ -87,19 +96,87 @@ def test_dominated_points_do_not_change_the_hypervolume(k):
     assert hypervolume(np.concatenate([dominated, front]), ref) == pytest.approx(hv, rel=1e-12)
 
 
-@pytest.mark.parametrize(("k", "seed"), [(2, 0), (2, 1), (3, 2), (3, 3), (4, 4)])
-def test_hypervolume_matches_pymoo_on_random_fronts(k, seed):
-    rng = np.random.default_rng(seed)
-    points = _random_front(rng, 40, k) + rng.normal(size=k)  # shift: mixed signs
-    for ref in (points.min(0) - 0.1, np.median(points, 0)):  # median: some points outside
-        expected = HV(ref_point=-ref)(-points)  # pymoo minimises: negate both
-        assert expected > 0
-        assert hypervolume(points, ref) == pytest.approx(expected, rel=1e-9)
-    # torch tensors go in as well
-    ref = points.min(0) - 0.1
-    assert hypervolume(torch.from_numpy(points).float(), torch.from_numpy(ref)) == pytest.approx(
-        HV(ref_point=-ref)(-points), rel=1e-5
+def _exact_hypervolume(points: np.ndarray, ref: np.ndarray) -> float:
+    """Inclusion–exclusion over the points that strictly dominate ``ref`` (maximisation):
+    ``HV = sum_{S != {}} (-1)^(|S| + 1) prod_k (min_{p in S} p_k - ref_k)``; ``2^P - 1`` terms."""
+    inside = [p for p in np.asarray(points, dtype=np.float64) if (p > ref).all()]
+    total = 0.0
+    for size in range(1, len(inside) + 1):
+        for subset in itertools.combinations(inside, size):
+            corner = np.min(subset, axis=0)  # the intersection of the boxes [ref, p], p in S
+            total += (-1) ** (size + 1) * float(np.prod(corner - ref))
+    return total
+
+
+def test_exact_hypervolume_helper_by_hand():
+    assert _exact_hypervolume(np.array([[1.0, 3.0], [2.0, 2.0], [3.0, 1.0]]), np.zeros(2)) == 6.0
+    assert _exact_hypervolume(np.zeros((0, 2)), np.zeros(2)) == 0.0
+
+
+@pytest.mark.parametrize("k", [2, 3, 4])
+def test_hypervolume_matches_inclusion_exclusion_on_random_fronts(k):
+    rng = np.random.default_rng(k)
+    for n in range(1, 8):
+        for _ in range(5):
+            points = rng.normal(size=(n, k)) * rng.uniform(0.5, 3.0, size=k)  # mixed signs
+            for ref in (points.min(0) - rng.uniform(0.0, 0.5, size=k), np.median(points, 0)):
+                expected = _exact_hypervolume(points, ref)  # median: some points outside
+                assert hypervolume(points, ref) == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    # torch tensors go in as well (float32 points are converted to float64 first)
+    points = torch.rand(6, k, generator=torch.Generator().manual_seed(k))
+    ref = torch.zeros(k, dtype=torch.float64)
+    exact = _exact_hypervolume(points.double().numpy(), ref.numpy())
+    assert hypervolume(points, ref) == pytest.approx(exact, rel=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    k=st.integers(2, 4),
+    data=st.data(),
+)
+def test_hypervolume_matches_inclusion_exclusion_on_grid_fronts(k, data):
+    """Coordinates on a half-integer grid: duplicates, dominated points, ties and points on the
+    reference boundary (``p_k == ref_k``) come up often."""
+    n = data.draw(st.integers(1, 7), label="n")
+    grid = st.integers(-4, 4).map(lambda v: v / 2)
+    points = np.array(
+        data.draw(
+            st.lists(st.lists(grid, min_size=k, max_size=k), min_size=n, max_size=n), label="points"
+        )
     )
+    ref = np.array(data.draw(st.lists(grid, min_size=k, max_size=k), label="ref"))
+    expected = _exact_hypervolume(points, ref)
+    assert hypervolume(points, ref) == pytest.approx(expected, rel=1e-12, abs=1e-12)
+
+
+def test_hypervolume_degenerate_fronts():
+    ref = np.zeros(3)
+    front = np.array([[2.0, 1.0, 1.0], [1.0, 2.0, 1.0], [1.0, 1.0, 2.0]])
+    hv = hypervolume(front, ref)
+    assert hv == pytest.approx(_exact_hypervolume(front, ref)) == pytest.approx(4.0)
+    # duplicates count once
+    assert hypervolume(np.concatenate([front, front, front[:1]]), ref) == pytest.approx(hv)
+    # dominated points add nothing (one of them equal to a front point in two objectives)
+    dominated = np.array([[1.0, 1.0, 1.0], [2.0, 0.5, 1.0], [0.5, 0.5, 0.5]])
+    assert hypervolume(np.concatenate([dominated, front]), ref) == pytest.approx(hv)
+    # a point on the reference boundary (p_k == ref_k in one objective) has no volume
+    boundary = np.array([[5.0, 0.0, 5.0], [0.0, 0.0, 0.0]])
+    assert hypervolume(boundary, ref) == 0.0 == _exact_hypervolume(boundary, ref)
+    assert hypervolume(np.concatenate([front, boundary]), ref) == pytest.approx(hv)
+    # one point: the volume of its box
+    assert hypervolume([[1.5, 2.0, 3.0]], ref) == pytest.approx(9.0)
+
+
+def test_hypervolume_of_an_empty_front_is_zero_when_k_is_known():
+    assert hypervolume(np.zeros((0, 2)), [0.0, 0.0]) == 0.0
+    assert hypervolume(np.zeros(0), [0.0, 0.0, 0.0]) == 0.0  # shape (0,): K from the reference
+    assert hypervolume([], np.zeros(4)) == 0.0
+    assert hypervolume(torch.zeros(0), torch.zeros(2)) == 0.0
+    assert hypervolume(np.zeros((0, 2)), 0.0) == 0.0  # a scalar reference: K from the points
+    with pytest.raises(ValueError, match=r"needs ref_point of shape \[K\]"):
+        hypervolume([], 0.0)  # neither tells K
+    with pytest.raises(ValueError, match=r"ref_point must have shape \[K=2\]"):
+        hypervolume(np.zeros((0, 2)), [0.0, 0.0, 0.0])
 
 
 def test_hypervolume_bad_shapes_and_values():

@@ -62,11 +62,11 @@ def tchebycheff_scalarisation(
 ) -> torch.Tensor:
     """Augmented weighted Tchebycheff utility ``U(w, J)``, to be **maximised**.
 
-    Without an agent dim (Eq. Tcheb-problem)::
+    Without an agent dim (Eq. (3))::
 
         U(w, J) = min_i w_i J_i + rho * sum_i J_i
 
-    and for a team with per-agent weights ``w_ji`` and returns ``J_ji`` (Eq. real-objective, ``j``
+    and for a team with per-agent weights ``w_ji`` and returns ``J_ji`` (Eq. (4), ``j``
     over agents, ``i`` over objectives)::
 
         U(w, J) = min_i sum_j w_ji J_ji + rho * sum_i sum_j J_ji
@@ -82,7 +82,7 @@ def tchebycheff_scalarisation(
         weights: ``[..., K]`` (or ``[*B, N, K]`` with ``agents=True``), on the simplex.
         returns: same shape as ``weights`` up to broadcasting; the vector returns ``J``.
         rho: augmentation coefficient, ``>= 0`` (0 gives the plain Tchebycheff scalarisation).
-        agents: whether dim -2 is the agent dim, summed inside the ``min`` (Eq. real-objective).
+        agents: whether dim -2 is the agent dim, summed inside the ``min`` (Eq. (4)).
         reference: optional lower bound ``z``, ``[K]`` or broadcastable to ``returns`` minus the
             agent dim; the utility is computed on ``J - z``.
 
@@ -181,16 +181,16 @@ def normalised_deviation(
 ) -> torch.Tensor:
     """Normalised weighted deviation from the utopia ``L_w(V)``, to be **minimised**.
 
-    The minimisation form of the Tchebycheff problem (paper Sec. IV-B), which stays meaningful for
-    mixed-sign returns because it measures distances to the utopia ``v*``. With ``j`` over agents
-    and ``i`` over objectives, ``d_ji = |V_ji - v*_i| / (|v*_i| + eps)``:
+    The minimisation form of the Tchebycheff problem (paper Sec. IV-B, Eq. (8)), which stays
+    meaningful for mixed-sign returns because it measures distances to the utopia ``v*``. With
+    ``j`` over agents and ``i`` over objectives, ``d_ji = |V_ji - v*_i| / (|v*_i| + eps)``:
 
     * ``agents=False``: ``L_w(V) = max_i w_i d_i`` per ``[..., K]`` row;
-    * ``agents=True, reduction="sum_max"`` (Sec. IV-B, the weight-training loss):
+    * ``agents=True, reduction="sum_max"`` (Eq. (8) as printed, plus ``eps``):
       ``L_w(V) = sum_j max_i w_ji d_ji``;
-    * ``agents=True, reduction="max_sum"`` (Eq. mppi-value, Eq. monte-carlo-value and the
+    * ``agents=True, reduction="max_sum"`` (Eq. (10), Eq. (9) and the
       ``j_max`` of Sec. IV-B / V): ``V_max = max_i sum_j w_ji d_ji``, the worst weighted objective
-      of the team, which is the form consistent with Eq. real-objective.
+      of the team, which is the form consistent with Eq. (4).
 
     The two team forms coincide for one agent. ``eps`` is the paper's ``epsilon = 1e-6`` that keeps
     the denominator away from 0.

@@ -514,6 +514,62 @@ def test_is_init_resets_the_states():
     torch.testing.assert_close(out2["next", "agents", "x2"], out["next", "agents", "x2"])
 
 
+# ---------------------------------------------------------------------------- parameter sharing
+def test_rekeyed_shares_the_parameters_and_computes_the_same_function():
+    gen = torch.Generator().manual_seed(21)
+    module = OpinionDynamicsWeights(3, n_agents=5)
+    _randomise_parameters(module, gen, scale=1.0)
+    twin = module.rekeyed("team_1")
+    assert twin.in_keys == [
+        ("team_1", "embedding"),
+        ("team_1", "adjacency"),
+        ("team_1", "x1"),
+        ("team_1", "x2"),
+        "is_init",
+    ]
+    assert twin.n_agents == 5 and twin.mode == module.mode and twin.dt == module.dt
+    params = dict(module.named_parameters())
+    assert dict(twin.named_parameters()).keys() == params.keys()
+    assert all(p is params[n] for n, p in twin.named_parameters())
+    assert all(b is dict(module.named_buffers())[n] for n, b in twin.named_buffers())
+
+    xi = torch.rand(2, 5, 3, generator=gen)
+    adjacency = torch.rand(2, 5, 5, generator=gen) < 0.5
+    x1, x2 = torch.randn(2, 5, 3, generator=gen), torch.rand(2, 5, 3, generator=gen)
+
+    def outputs(mod, group):
+        out = mod(_td(xi, adjacency, x1, x2, group=group))
+        return [out[group, "concentration"], out["next", group, "x1"], out["next", group, "x2"]]
+
+    for a, b in zip(outputs(module, "agents"), outputs(twin, "team_1"), strict=True):
+        assert torch.equal(a, b)
+    # one optimiser step through the twin moves the original
+    before = [t.detach().clone() for t in outputs(module, "agents")]
+    optim = torch.optim.SGD(twin.parameters(), lr=0.5)
+    outputs(twin, "team_1")[0].log().sum().backward()
+    optim.step()
+    after = outputs(module, "agents")
+    assert not torch.equal(after[0], before[0])
+    for a, b in zip(after, outputs(twin, "team_1"), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_rekeyed_moves_the_keys_under_the_group_and_takes_overrides():
+    module = OpinionDynamicsWeights(
+        3, mode="no_sync", embedding_key=("agents", "xi"), concentration_key="alpha"
+    )
+    twin = module.rekeyed(("teams", "red"), n_agents=4)
+    assert twin.embedding_key == ("teams", "red", "xi")  # under the old group: moved
+    assert twin.concentration_key == "alpha"  # elsewhere: kept
+    assert twin.x2_key == ("teams", "red", "x2") and twin.is_init_key == "is_init"
+    assert twin.mode == "no_sync" and twin.n_agents == 4
+    again = module.rekeyed("team_2", embedding_key=None, is_init_key=("team_2", "is_init"))
+    assert again.embedding_key == ("team_2", "embedding")
+    assert again.is_init_key == ("team_2", "is_init")
+    with pytest.raises(ValueError, match=r"rekeyed can only change .*\['dt'\]"):
+        module.rekeyed("team_1", dt=0.1)
+
+
 # ---------------------------------------------------------------------------- sampler
 def test_sampler_draws_on_the_simplex_and_the_deterministic_mode_is_the_mean():
     torch.manual_seed(0)

@@ -1,5 +1,6 @@
-"""Tests of cimorl.objectives.losses: vector GAE, CIMORLLoss, MOMAPPOLoss (TorchRL conventions,
-gradient paths, the paper's equations as implemented, and a small PPO loop that learns)."""
+"""Tests of the losses of cimorl.objectives (value.py, ppo.py, cimorl.py, momappo.py, utils.py):
+vector GAE, CIMORLLoss, MOMAPPOLoss (TorchRL conventions, gradient paths, the paper's equations as
+implemented, the expert switch, saving without the archive, and a small PPO loop that learns)."""
 
 from __future__ import annotations
 
@@ -20,14 +21,20 @@ from torchrl.envs import (
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
-import cimorl.objectives.losses as losses
+import cimorl.objectives.cimorl
+import cimorl.objectives.momappo
+import cimorl.objectives.ppo
+import cimorl.objectives.utils
+import cimorl.objectives.value
 from cimorl.envs import ResourceAssignmentEnv
 from cimorl.envs.attack_defend import AttackDefendEnv
 from cimorl.modules import make_attack_defend_modules, make_resource_modules
 from cimorl.objectives import (
     CIMORLLoss,
     MOMAPPOLoss,
+    ParetoArchive,
     VectorGAE,
+    archive_values,
     linear_scalarisation,
     tchebycheff_scalarisation,
     uniform_simplex,
@@ -101,8 +108,18 @@ def _expert(td: TensorDictBase, group: str = "agents") -> TensorDictBase:
 
 
 # --------------------------------------------------------------------------- docs
-def test_doctests():
-    result = doctest.testmod(losses, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+@pytest.mark.parametrize(
+    "module",
+    [
+        cimorl.objectives.value,
+        cimorl.objectives.ppo,
+        cimorl.objectives.cimorl,
+        cimorl.objectives.momappo,
+        cimorl.objectives.utils,
+    ],
+)
+def test_doctests(module):
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
 
 
@@ -457,6 +474,141 @@ def test_masked_agents_do_not_count(setup):
     out = loss(perturbed)
     for key, value in _loss_entries(ref).items():
         torch.testing.assert_close(out[key], value)
+
+
+# --------------------------------------------------------------------------- the expert switch
+def test_use_expert_none_uses_the_expert_when_the_batch_has_one(setup):
+    _, td, loss = setup
+    assert loss.use_expert is None
+    loss.set_alpha(0.5)
+    assert "loss_expert" not in loss(td).keys()
+    assert "loss_expert" in loss(_expert(td)).keys()
+    assert ("agents", "expert_loc") not in loss.in_keys
+
+
+def test_use_expert_true_requires_the_expert_keys(setup):
+    m, td, loss = setup
+    loss.set_alpha(0.5)
+    strict = CIMORLLoss.from_modules(m, archive=loss.archive, use_expert=True, alpha=0.5)
+    assert ("agents", "expert_loc") in strict.in_keys and (
+        "agents",
+        "expert_scale",
+    ) in strict.in_keys
+    with pytest.raises(ValueError, match=r"use_expert=True.*'expert_loc'.*'expert_scale'"):
+        strict(td)
+    with pytest.raises(
+        ValueError,
+        match=r"use_expert=True but the batch has no \('agents', 'expert_scale'\) \(expert_scale\);",
+    ):
+        strict(_expert(td).exclude(("agents", "expert_scale")))
+    data = _expert(td)
+    torch.manual_seed(0)
+    ref = loss(data)
+    torch.manual_seed(0)
+    out = strict(data)
+    assert set(_loss_entries(out)) == set(_loss_entries(ref))
+    for key, value in _loss_entries(ref).items():
+        torch.testing.assert_close(out[key], value)
+    momappo = MOMAPPOLoss.from_modules(m, use_expert=True)
+    with pytest.raises(ValueError, match="use_expert=True"):
+        momappo(td)
+
+
+def test_use_expert_false_is_plain_ppo_even_with_expert_keys(setup):
+    m, td, loss = setup
+    loss.set_alpha(0.5)
+    plain = CIMORLLoss.from_modules(m, archive=loss.archive, use_expert=False, alpha=0.5)
+    torch.manual_seed(0)
+    ref = loss(td)  # no expert in the batch: unscaled PPO term
+    torch.manual_seed(0)
+    out = plain(_expert(td))
+    assert "loss_expert" not in out.keys()
+    assert set(_loss_entries(out)) == set(_loss_entries(ref))
+    for key, value in _loss_entries(ref).items():
+        torch.testing.assert_close(out[key], value)
+    with pytest.raises(ValueError, match="use_expert must be None, True or False"):
+        CIMORLLoss.from_modules(m, use_expert="yes")
+
+
+# --------------------------------------------------------------------------- keys the app reads
+@pytest.mark.parametrize("group", ["team_1", ("teams", "red")])
+def test_tensor_keys_are_the_group_keys_after_construction(setup, group):
+    m, _, _ = setup
+    prefix = group if isinstance(group, tuple) else (group,)
+    losses = [
+        CIMORLLoss(m.actor, m.critic, m.weights, m.sampler, num_objectives=K, group=group),
+        MOMAPPOLoss(m.actor, m.critic, group=group),
+    ]
+    for loss in losses:
+        tk = loss.tensor_keys
+        assert tk.value == (*prefix, "state_value")
+        assert tk.value_target == (*prefix, "value_target")
+        assert tk.advantage == (*prefix, "advantage")
+        assert tk.weights == (*prefix, "weights")
+        assert tk.reward == (*prefix, "reward")
+        assert tk.agent_mask == (*prefix, "mask")
+        assert (tk.done, tk.terminated) == ("done", "terminated")
+        for name, key in vars(tk).items():
+            if name not in ("done", "terminated"):
+                assert key[: len(prefix)] == prefix, (name, key)
+
+
+def test_the_value_estimator_reads_the_loss_keys(setup):
+    _, _, loss = setup
+    tk, est = loss.tensor_keys, loss.value_estimator.tensor_keys
+    assert est.value == tk.value == ("agents", "state_value")
+    assert est.reward == tk.reward and est.advantage == tk.advantage
+    assert est.value_target == tk.value_target and est.done == tk.done
+
+
+# --------------------------------------------------------------------------- the shared archive
+def test_update_archive_inserts_archive_points_vectors_through_archive_values(setup):
+    m, td, _ = setup
+    loss = CIMORLLoss.from_modules(m, archive_points=3)
+    kept = loss.update_archive(td)
+    assert kept.shape == (3,)
+    archive = ParetoArchive(K)
+    again = archive_values(td, archive, ("agents", "state_value"), 3, agent_mask=("agents", "mask"))
+    assert torch.equal(kept, again)
+    assert torch.equal(loss.archive.front, archive.front)
+    assert torch.equal(loss.archive.utopia, archive.utopia)
+    # archive_source="value_target" inserts the targets, and the agent mask is respected
+    masked = td.clone(False)
+    mask = torch.ones(N_ENVS, T, N, dtype=torch.bool)
+    mask[..., 0] = False
+    masked["agents", "mask"] = mask
+    masked["agents", "value_target"] = td["agents", "value_target"].clone()
+    masked["agents", "value_target"][..., 0, :] = 1e6  # would dominate everything
+    loss = CIMORLLoss.from_modules(m, archive_source="value_target")
+    loss.update_archive(masked)
+    assert len(loss.archive) > 0 and (loss.archive.utopia < 1e6).all()
+
+
+def test_state_dict_leaves_the_archive_to_its_owner(setup):
+    _, _, loss = setup
+    state = loss.state_dict()
+    assert len(loss.archive) > 0
+    assert not any(k.startswith("archive.") for k in state), list(state)
+    assert any(k.startswith("actor_network.") for k in state)
+    nested = nn.ModuleDict({"cimorl": loss}).state_dict()
+    assert not any(".archive." in k for k in nested) and any(
+        k.startswith("cimorl.") for k in nested
+    )
+    # loading restores the networks and leaves the (other) archive as it is, also from an old
+    # state dict that still holds the archive
+    _, m2 = _modules(seed=1)
+    other = CIMORLLoss.from_modules(m2)
+    assert len(other.archive) == 0
+    legacy = {**state, **{f"archive.{k}": v for k, v in loss.archive.state_dict().items()}}
+    for source in (state, legacy):
+        other.load_state_dict(source)
+        assert len(other.archive) == 0
+        for key, value in other.state_dict().items():
+            torch.testing.assert_close(value, state[key], rtol=0, atol=0)
+    # the archive is still a submodule: .to() moves (here: casts) it with the loss
+    loss.to(torch.float64)
+    assert loss.archive.values.dtype == torch.float64 and loss.archive.utopia.dtype == torch.float64
+    loss.to(torch.float32)
 
 
 # --------------------------------------------------------------------------- several groups

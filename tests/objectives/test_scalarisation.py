@@ -1,4 +1,4 @@
-"""Tests of cimorl.objectives.scalarisation (paper Eq. Tcheb-problem, Eq. real-objective, Sec. IV-B)."""
+"""Tests of cimorl.objectives.scalarisation (paper Eq. (3), Eq. (4), Sec. IV-B)."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def test_doctests():
 
 # --------------------------------------------------------------------------- reference formulas
 def _reference_team_tchebycheff(w, J, rho):
-    """Eq. real-objective with explicit loops: [N, K] -> scalar."""
+    """Eq. (4) with explicit loops: [N, K] -> scalar."""
     n, k = J.shape
     per_objective = [sum(w[j, i] * J[j, i] for j in range(n)) for i in range(k)]
     return min(per_objective) + rho * sum(J[j, i] for j in range(n) for i in range(k))
@@ -70,7 +70,7 @@ def test_tchebycheff_matches_equations():
     assert team.shape == (4,)
     for b in range(4):
         assert team[b].item() == pytest.approx(_reference_team_tchebycheff(w[b], J[b], 0.05))
-    # without agents: Eq. Tcheb-problem on every row
+    # without agents: Eq. (3) on every row
     single = tchebycheff_scalarisation(w, J, rho=0.05)
     assert single.shape == (4, 3)
     expected = (w * J).amin(-1) + 0.05 * J.sum(-1)

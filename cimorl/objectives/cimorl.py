@@ -1,0 +1,354 @@
+"""The CIMORL loss (paper Sec. IV-B and V): PPO-clip on the worst weighted objective + weight loss.
+
+:class:`CIMORLLoss` is :class:`~cimorl.objectives.ppo.MultiObjectivePPOLoss` with the ``j_max``
+scalarisation and one more entry, ``loss_weights``, the regret-based loss of the weight
+distribution. It reads the utopia and the regret from a :class:`ParetoArchive`, which may be shared
+by the losses of several groups and is therefore saved by its owner, not by the loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+
+from cimorl.objectives.pareto import ParetoArchive, RegretKind
+from cimorl.objectives.ppo import MultiObjectivePPOLoss
+from cimorl.objectives.scalarisation import worst_objective
+from cimorl.objectives.surrogate import clipped_surrogate, standardise
+from cimorl.objectives.utils import ARCHIVE_POINTS, archive_values, keep_out_of_state_dict
+
+__all__ = ["CIMORLLoss"]
+
+ArchiveSource = Literal["value", "value_target"]
+
+
+class CIMORLLoss(MultiObjectivePPOLoss):
+    """The CIMORL loss (paper Sec. IV-B and V) as a TorchRL ``LossModule``.
+
+    With ``d_ji = |V_ji - v*_i| / (|v*_i| + eps)`` (``j`` agents, ``i`` objectives, ``v*`` the
+    archive's utopia, ``V`` the stored critic values):
+
+    * ``j_max = argmax_i sum_j w_ji d_ji`` per sample (:func:`worst_objective`; Sec. IV-B, the
+      ``j_max`` display), the worst weighted objective of the team;
+    * ``A_team = sum_j A_{j, j_max}``, the team advantage of that objective, on which the
+      policy's PPO-clip term runs (Sec. V, ``J_pi``) — see :class:`MultiObjectivePPOLoss` for
+      ``loss_policy``, ``loss_expert`` (Eq. (12), the expert loss), ``loss_entropy`` and
+      ``loss_critic``;
+    * ``loss_weights`` (Sec. IV-B, the weight loss ``L_w``) on the log-density ``log W(ŵ | p_w)``
+      of the stored weights under the Dirichlet the weight predictor gives now, PPO-clipped with
+      ``rho_w = W(ŵ | p_w) / W_old(ŵ | p_w)`` per agent::
+
+          c_j = Â_team - regret_coeff r̂(ŵ_j | w*)
+          loss_weights = weights_coeff E[-min(rho_w c, clip(rho_w, 1 - eps, 1 + eps) c)]
+
+      ``r`` is :meth:`ParetoArchive.regret` of the agent's weight and value vector (Sec. IV-B, the
+      regret ``r(ŵ|w*)``; ``>= 0``, to minimise; ``regret_kind="paper"`` uses the printed
+      formula). At ``rho_w = 1`` the gradient is that of the paper's
+      ``E[log W r] - E[log W sum_j A_{j, j_max}]``. With ``normalize_advantage`` both ``Â_team``
+      and ``r̂`` are standardised over the batch (a baseline: the expected gradient keeps its
+      direction).
+
+    Gradient paths: ``loss_weights`` reaches the weight predictor and the encoder (through the
+    embedding); ``loss_policy``/``loss_expert``/``loss_entropy`` reach the actor and the encoder
+    (through the features) — the weights are the stored samples, an input, so never the weight
+    predictor; ``loss_critic`` reaches the critic only (it has its own encoder). Advantages,
+    values, ``j_max`` and the regret carry no gradient.
+
+    The archive: :meth:`compute_advantage` (run once per rollout, or by ``forward`` when the
+    batch has no advantage) inserts per-agent value vectors into the :class:`ParetoArchive`
+    (:meth:`update_archive`), which updates the utopia (the paper's schedule: once per rollout
+    iteration). ``forward`` needs a non-empty archive. The archive is a registered submodule
+    (``loss.to(device)`` moves it) but is **not** in ``loss.state_dict()``, and
+    ``loss.load_state_dict`` leaves it as it is (see :func:`keep_out_of_state_dict`): the losses of
+    several groups share one archive, so its owner saves ``archive.state_dict()`` once.
+
+    Args:
+        actor_network: the policy (``ProbabilisticActor``) on features and stored weights.
+        critic_network: the vector critic ``V(z, w)``.
+        weight_network: the weight predictor (``OpinionDynamicsWeights``) writing the Dirichlet
+            concentration from the embedding, adjacency and the stored ``x1``/``x2``.
+        weight_sampler: the Dirichlet ``ProbabilisticTensorDictModule`` (its ``get_dist`` reads the
+            concentration).
+
+    Keyword Args:
+        encoder: the encoder shared by the actor and the weight predictor (run once per call).
+        archive: the Pareto archive (front, utopia, ``w*``); default a new
+            ``ParetoArchive(num_objectives)``.
+        num_objectives: ``K``, needed when ``archive`` is not given.
+        group: the TorchRL group; prefixes every default key but ``done``/``terminated``.
+        weights_coeff: weight of ``loss_weights``.
+        regret_coeff: weight of the regret inside the weight term's coefficient.
+        regret_kind: ``"selection"`` (default, ``>= 0``) or ``"paper"``; see
+            :meth:`ParetoArchive.regret`.
+        archive_points: at most this many per-agent value vectors (evenly strided) are inserted
+            per :meth:`update_archive` (:func:`archive_values`), which keeps the archive's
+            pairwise dominance cheap.
+        archive_source: insert the critic values (``"value"``, the paper's ``V^{pi, w}``) or the
+            GAE targets (``"value_target"``).
+        **kwargs: the options of :class:`MultiObjectivePPOLoss` (``clip_epsilon``,
+            ``entropy_coeff``, ``critic_coeff``, ``expert_coeff``, ``alpha``, ``use_expert``,
+            ``normalize_advantage``, ``loss_critic_type``, ``reduction``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from cimorl.envs import ResourceAssignmentEnv
+        >>> from cimorl.modules import make_resource_modules
+        >>> from cimorl.objectives import CIMORLLoss
+        >>> _ = torch.manual_seed(0)
+        >>> env = ResourceAssignmentEnv(num_envs=2, seed=0, max_steps=4)
+        >>> m = make_resource_modules(env)
+        >>> env = TransformedEnv(env, m.env_transforms())
+        >>> with torch.no_grad():
+        ...     rollout = env.rollout(4, m.policy)  # [2, 4]
+        >>> loss = CIMORLLoss.from_modules(m)
+        >>> _ = loss.make_value_estimator(gamma=0.99, lmbda=0.95)  # the default, made explicit
+        >>> rollout = loss.compute_advantage(rollout)  # + archive insertion
+        >>> rollout["agents", "advantage"].shape  # [*B, T, N, K]
+        torch.Size([2, 4, 5, 6])
+        >>> out = loss(rollout)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_critic', 'loss_entropy', 'loss_policy', 'loss_weights']
+        >>> out["j_max_hist"].shape  # share of samples whose worst objective is i
+        torch.Size([6])
+        >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        >>> total.backward()
+        >>> any(k.startswith("archive.") for k in loss.state_dict())  # saved by its owner
+        False
+    """
+
+    @dataclass
+    class _AcceptedKeys(MultiObjectivePPOLoss._AcceptedKeys):
+        """The keys of :class:`MultiObjectivePPOLoss` plus the weights' log-probability.
+
+        Attributes:
+            weights_log_prob: ``log W_old(ŵ | p_w)`` ``[*B, N]`` at collection.
+            regret: ``r(ŵ | w*)`` ``[*B, N]``, written by :meth:`CIMORLLoss.compute_advantage`
+                (computed in ``forward`` when absent).
+        """
+
+        weights_log_prob: NestedKey = ("agents", "weights_log_prob")
+        regret: NestedKey = ("agents", "regret")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    _schedulable_buffers = frozenset({"weights_coeff", "regret_coeff"})
+    _loss_names = (*MultiObjectivePPOLoss._loss_names, "loss_weights")
+    _diagnostic_names = (
+        *MultiObjectivePPOLoss._diagnostic_names,
+        "regret",
+        "weights_clip_fraction",
+        "weights_kl_approx",
+        "j_max_hist",
+    )
+
+    weights_coeff: Tensor
+    regret_coeff: Tensor
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        critic_network: TensorDictModuleBase,
+        weight_network: TensorDictModuleBase,
+        weight_sampler: TensorDictModuleBase,
+        *,
+        encoder: TensorDictModuleBase | None = None,
+        archive: ParetoArchive | None = None,
+        num_objectives: int | None = None,
+        group: str | tuple[str, ...] = "agents",
+        weights_coeff: float = 1.0,
+        regret_coeff: float = 1.0,
+        regret_kind: RegretKind = "selection",
+        archive_points: int = ARCHIVE_POINTS,
+        archive_source: ArchiveSource = "value",
+        **kwargs: Any,
+    ) -> None:
+        if not hasattr(weight_sampler, "get_dist"):
+            raise ValueError(
+                "weight_sampler must build the Dirichlet with get_dist(tensordict) (a "
+                f"ProbabilisticTensorDictModule), got {type(weight_sampler).__name__}"
+            )
+        if archive is None:
+            if num_objectives is None:
+                raise ValueError("give archive= or num_objectives= (K) to build the ParetoArchive")
+            archive = ParetoArchive(num_objectives)
+        elif num_objectives is not None and num_objectives != archive.num_objectives:
+            raise ValueError(
+                f"num_objectives={num_objectives} does not match the archive's "
+                f"{archive.num_objectives}"
+            )
+        if regret_kind not in ("selection", "paper"):
+            raise ValueError(f"regret_kind must be 'selection' or 'paper', got {regret_kind!r}")
+        if archive_points < 1:
+            raise ValueError(f"archive_points must be >= 1, got {archive_points}")
+        if archive_source not in ("value", "value_target"):
+            raise ValueError(
+                f"archive_source must be 'value' or 'value_target', got {archive_source!r}"
+            )
+        super().__init__(actor_network, critic_network, encoder=encoder, group=group, **kwargs)
+        self.weight_network = weight_network
+        self.weight_sampler = weight_sampler
+        self.archive = archive
+        keep_out_of_state_dict(self, "archive")
+        self.regret_kind = regret_kind
+        self.archive_points = int(archive_points)
+        self.archive_source = archive_source
+        device = self.alpha.device
+        self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
+        self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
+
+    @classmethod
+    def from_modules(
+        cls, modules: Any, *, archive: ParetoArchive | None = None, **kwargs: Any
+    ) -> CIMORLLoss:
+        """Build the loss from a :class:`~cimorl.modules.CIMORLModules` (one group's parts).
+
+        Args:
+            modules: has ``actor``, ``critic``, ``weights``, ``sampler``, ``encoder``, ``group``
+                and ``num_objectives``.
+            archive: the Pareto archive; default ``ParetoArchive(modules.num_objectives)``.
+            **kwargs: further options of :class:`CIMORLLoss`.
+        """
+        kwargs.setdefault("group", modules.group)
+        return cls(
+            modules.actor,
+            modules.critic,
+            modules.weights,
+            modules.sampler,
+            encoder=modules.encoder,
+            archive=archive,
+            num_objectives=None if archive is not None else modules.num_objectives,
+            **kwargs,
+        )
+
+    def _networks_in_order(self) -> list[TensorDictModuleBase]:
+        nets = super()._networks_in_order()
+        return [*nets[:-2], self.weight_network, *nets[-2:]]
+
+    def _extra_in_keys(self) -> tuple[NestedKey, ...]:
+        return (self.tensor_keys.weights_log_prob, self.tensor_keys.regret)
+
+    # ------------------------------------------------------------------ archive
+    def update_archive(self, tensordict: TensorDictBase) -> Tensor:
+        """Insert the batch's per-agent value vectors into the archive (and update the utopia).
+
+        :func:`archive_values` on the ``archive_source`` key with ``archive_points``, the agent
+        mask respected.
+
+        Args:
+            tensordict: holds ``value`` (or ``value_target``, see ``archive_source``)
+                ``[*B, N, K]``.
+
+        Returns:
+            ``[P]`` bool: which of the inserted vectors are archive entries afterwards.
+        """
+        tk = self.tensor_keys
+        source = getattr(tk, self.archive_source)
+        return archive_values(
+            tensordict, self.archive, source, self.archive_points, agent_mask=tk.agent_mask
+        )
+
+    def compute_advantage(
+        self, tensordict: TensorDictBase, *, update_archive: bool = True
+    ) -> TensorDictBase:
+        """Vector advantages (see :meth:`MultiObjectivePPOLoss.compute_advantage`) + archive update.
+
+        After the estimator, the batch's values are inserted into the archive and the regret of
+        every sample is written to the ``regret`` key (:meth:`regret`), so that the PPO epochs
+        over this rollout do not recompute it.
+
+        Args:
+            tensordict: ``[*B, T]`` rollout; modified in place.
+            update_archive: insert the batch's values into the archive afterwards (once per
+                rollout iteration is the paper's schedule).
+
+        Returns:
+            The same tensordict.
+        """
+        super().compute_advantage(tensordict)
+        if update_archive:
+            self.update_archive(tensordict)
+        if len(self.archive) > 0:
+            tensordict.set(self.tensor_keys.regret, self.regret(tensordict))
+        return tensordict
+
+    @torch.no_grad()
+    def regret(self, tensordict: TensorDictBase) -> Tensor:
+        """Regret ``r(ŵ_j | w*)`` ``[*B, N]`` of the stored weights, for the stored values.
+
+        :meth:`ParetoArchive.regret` of each agent's weight and value vector. It only depends on
+        the data and the archive, so :meth:`compute_advantage` stores it once per rollout (the
+        ``regret`` key) instead of recomputing it for every minibatch.
+
+        Args:
+            tensordict: holds ``weights`` and ``value`` ``[*B, N, K]``.
+
+        Returns:
+            ``[*B, N]``, ``>= 0`` with the default ``regret_kind="selection"``.
+        """
+        self._utopia()
+        weights = self._require(tensordict, "weights")
+        value = self._require(tensordict, "value")
+        self._check("value", value, weights.shape, " (the weights' shape [*B, N, K])")
+        return self.archive.regret(weights, value, kind=self.regret_kind).to(value.dtype)
+
+    # ------------------------------------------------------------------ hook and weight term
+    def _utopia(self) -> Tensor:
+        if len(self.archive) == 0:
+            raise ValueError(
+                "CIMORLLoss: the ParetoArchive is empty (no utopia yet): run "
+                "loss.compute_advantage(rollout) (or loss.update_archive(rollout)) before the loss"
+            )
+        return self.archive.utopia
+
+    def _scalarise(
+        self, advantage: Tensor, value: Tensor, weights: Tensor, mask: Tensor | None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        if mask is not None:  # agents out of the team neither weigh in j_max nor in the sum
+            weights = weights * mask.unsqueeze(-1)
+            advantage = advantage * mask.unsqueeze(-1)
+        utopia = self._utopia().to(value.dtype)
+        j_max = worst_objective(weights, value, utopia, eps=self.archive.eps)  # [*B]
+        index = j_max[..., None, None].expand(*advantage.shape[:-1], 1)
+        team = advantage.gather(-1, index).squeeze(-1).sum(-1)  # sum_j A_{j, j_max}
+        k = advantage.shape[-1]
+        hist = torch.bincount(j_max.reshape(-1), minlength=k).to(value.dtype)
+        return team, {"j_max_hist": hist / hist.sum().clamp_min(1)}
+
+    def _extra_terms(
+        self,
+        td: TensorDictBase,
+        team_hat: Tensor,
+        advantage: Tensor,
+        value: Tensor,
+        weights: Tensor,
+        mask: Tensor | None,
+        out: TensorDict,
+    ) -> None:
+        """``loss_weights``: regret + advantage term through ``log W(ŵ | p_w)``, PPO-clipped."""
+        prev_log_prob = self._require(td, "weights_log_prob")
+        if prev_log_prob.requires_grad:
+            raise ValueError(
+                f"CIMORLLoss: the stored {self.tensor_keys.weights_log_prob!r} must not require grad"
+            )
+        self._check("weights_log_prob", prev_log_prob, weights.shape[:-1], " ([*B, N])")
+        regret = td.get(self.tensor_keys.regret, None)
+        if regret is None:
+            regret = self.regret(td)
+        self._check("regret", regret, weights.shape[:-1], " ([*B, N])")
+        regret = regret.detach()
+        regret_hat = standardise(regret, mask) if self.normalize_advantage else regret
+        coeff = team_hat.unsqueeze(-1) - self.regret_coeff * regret_hat  # [*B, N]
+        self.weight_network(td)
+        log_prob = self.weight_sampler.get_dist(td).log_prob(weights)  # log W(ŵ | p_w), [*B, N]
+        loss, clipped, kl = clipped_surrogate(log_prob, prev_log_prob, coeff, self.clip_epsilon)
+        out.set("loss_weights", self.weights_coeff * self._reduce(loss, mask))
+        out.set("regret", self._mean(regret, mask))
+        out.set("weights_clip_fraction", self._mean(clipped, mask))
+        out.set("weights_kl_approx", self._mean(kl, mask))
