@@ -17,8 +17,8 @@ import time
 import torch
 from hydra import compose, initialize_config_module
 
-from cimorl.config import register_configs
-from cimorl.train import Trainer
+from cimorl.apps.config import register_configs
+from cimorl.training import Experiment
 
 
 def main() -> None:
@@ -39,9 +39,10 @@ def main() -> None:
                 *args.overrides,
             ],
         )
-    trainer = Trainer(cfg, "/tmp/cimorl_bench_train")
+    experiment = Experiment(cfg, "/tmp/cimorl_bench_train")
+    algorithm = experiment.algorithm
     frames = cfg.algo.frames_per_batch
-    collector = trainer._collector(frames * (args.iterations + 1))
+    collector = experiment.collector(frames * (args.iterations + 1))
     it = iter(collector)
     next(it)  # warm-up
     times = {"collect": 0.0, "gae": 0.0, "update": 0.0}
@@ -50,16 +51,16 @@ def main() -> None:
         batch = next(it)
         t1 = time.perf_counter()
         with torch.no_grad():
-            trainer.algo.prepare(batch)
+            algorithm.prepare(batch)
         t2 = time.perf_counter()
-        trainer._update(batch)  # runs prepare again first: its measured time is subtracted
+        algorithm.update(batch)  # runs prepare again first: its measured time is subtracted
         t3 = time.perf_counter()
         times["collect"] += t1 - t0
         times["gae"] += t2 - t1
         times["update"] += (t3 - t2) - (t2 - t1)
     collector.shutdown()
     t0 = time.perf_counter()
-    trainer.evaluate()
+    experiment.evaluate()
     evaluation = time.perf_counter() - t0
     n = args.iterations
     per_iter = {k: v / n for k, v in times.items()}
@@ -76,7 +77,7 @@ def main() -> None:
         with initialize_config_module("cimorl.conf", version_base="1.3"):
             cfg = compose("config", overrides=["experiment.progress=false"])
         t0 = time.perf_counter()
-        Trainer(cfg, "/tmp/cimorl_bench_default").train()
+        Experiment(cfg, "/tmp/cimorl_bench_default").run()
         print(f"default cimorl-train run: {time.perf_counter() - t0:.1f} s wall")
 
 

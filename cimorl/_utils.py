@@ -14,7 +14,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["as_tuple", "check_shape", "group_key", "locate", "require", "to_numpy"]
+__all__ = [
+    "as_tuple",
+    "check_shape",
+    "group_key",
+    "locate",
+    "require",
+    "scenario_of",
+    "to_numpy",
+]
 
 
 def as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -91,3 +99,19 @@ def locate(path: str) -> Any:
             raise ImportError(f"module {module_name!r} has no attribute {attr!r} (from {path!r})")
         obj = getattr(obj, part)
     return obj
+
+
+def scenario_of(env: Any) -> Any:
+    """The scenario core of a cimorl env (through ``TransformedEnv``), or ``None`` for other envs.
+
+    Reads the instance's own attributes: batched envs (``SerialEnv``) forward unknown attribute
+    lookups to workers that may not exist yet.
+    """
+    seen = set()
+    while env is not None and id(env) not in seen:
+        seen.add(id(env))
+        own = vars(env) if hasattr(env, "__dict__") else {}
+        if own.get("scenario") is not None:
+            return own["scenario"]
+        env = own.get("_modules", {}).get("base_env")  # TransformedEnv (an nn.Module child)
+    return None

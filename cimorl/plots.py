@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from cimorl._utils import to_numpy
 from cimorl.metrics import normalised_returns
 
 if TYPE_CHECKING:
@@ -38,15 +39,6 @@ ArrayLike = np.ndarray | torch.Tensor | Sequence[Any]
 PathLike = str | os.PathLike[str]
 
 _DPI = 120
-
-
-def _array(name: str, x: ArrayLike) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().to("cpu", torch.float64).numpy()
-    try:
-        return np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be an array of numbers, got {type(x).__name__}") from err
 
 
 def _figure(nrows: int, ncols: int, figsize: tuple[float, float]) -> tuple[Figure, np.ndarray]:
@@ -105,7 +97,7 @@ def _point_sets(
         raw = list(points)
     else:
         raw = [points]
-    sets = [_array(f"points[{i}]", p) for i, p in enumerate(raw)]
+    sets = [to_numpy(f"points[{i}]", p) for i, p in enumerate(raw)]
     for i, s in enumerate(sets):
         if s.ndim != 2 or s.shape[1] < 2:
             raise ValueError(
@@ -225,7 +217,7 @@ def plot_learning_curves(
     """
     if not history:
         raise ValueError("history must hold at least one metric, got an empty mapping")
-    x = _array("steps", steps)
+    x = to_numpy("steps", steps)
     if x.ndim != 1:
         raise ValueError(f"steps must have shape [T], got steps of shape {x.shape}")
     nrows, ncols = _grid(len(history))
@@ -233,7 +225,7 @@ def plot_learning_curves(
     for ax in axes.flat[len(history) :]:
         ax.set_axis_off()
     for ax, (name, values) in zip(axes.flat, history.items(), strict=False):
-        y = _array(f"history[{name!r}]", values)
+        y = to_numpy(f"history[{name!r}]", values)
         if y.ndim not in (1, 2) or y.shape[-1] != x.shape[0]:
             raise ValueError(
                 f"history[{name!r}] must have shape [T={x.shape[0]}] or [runs, T={x.shape[0]}] "
@@ -342,7 +334,7 @@ def plot_weight_trajectories(
         ...     plot_weight_trajectories(conc, f"{d}/weights.png").stat().st_size > 0
         True
     """
-    c = _array("concentrations", concentrations)
+    c = to_numpy("concentrations", concentrations)
     if c.ndim == 2:
         c = c[:, None, :]
     if c.ndim != 3 or c.shape[-1] < 1:
@@ -355,7 +347,7 @@ def plot_weight_trajectories(
         raise ValueError("concentrations must be finite, >= 0 and with a positive sum over K")
     w = c / total  # [T, N, K]
     t, n, k = w.shape
-    x = np.arange(t) if steps is None else _array("steps", steps)
+    x = np.arange(t) if steps is None else to_numpy("steps", steps)
     if x.shape != (t,):
         raise ValueError(f"steps must have shape [T={t}], got steps of shape {x.shape}")
     names = _names(objective_names, k, "objective_names", "objective")
@@ -388,7 +380,7 @@ def _region(i: int, region: Any) -> tuple[np.ndarray, float, str | None, Any]:
             f"regions[{i}] must be (center, radius) or {{'center', 'radius', 'label', 'color'}}, "
             f"got {region!r}"
         )
-    c = _array(f"regions[{i}] center", center)
+    c = to_numpy(f"regions[{i}] center", center)
     if c.ndim != 1 or c.shape[0] < 2 or radius is None or float(radius) <= 0:
         raise ValueError(
             f"regions[{i}] needs a center [dim >= 2] and a radius > 0, got center of shape "
@@ -430,7 +422,7 @@ def plot_trajectories(
     """
     from matplotlib.patches import Circle
 
-    p = _array("positions", positions)
+    p = to_numpy("positions", positions)
     if p.ndim != 3 or p.shape[-1] < 2:
         raise ValueError(
             f"positions must have shape [T, N, dim] with dim >= 2, got positions of shape {p.shape}"
@@ -439,7 +431,7 @@ def plot_trajectories(
     if groups is None:
         colours = _colours(n)
     else:
-        g = _array("groups", groups)
+        g = to_numpy("groups", groups)
         if g.shape != (n,):
             raise ValueError(f"groups must have shape [N={n}], got groups of shape {g.shape}")
         codes = np.unique(g, return_inverse=True)[1]

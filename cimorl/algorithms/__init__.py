@@ -1,15 +1,54 @@
-"""Algorithms: thin compositions of modules and a loss, looked up by ``algo.loss`` in the app.
+"""Algorithms: each owns its modules, losses, optimiser, schedules and ``update(batch)``.
 
-A new algorithm (experts, MO-MIX) is a new file that defines a builder and registers it with
-:func:`register`; the training app needs no edit.
+A new algorithm (experts, MO-MIX) is a new file that defines a config dataclass and a class
+decorated with :func:`register`, plus a YAML in ``cimorl/conf/algo/``; the training app needs
+no edit.
 """
 
 from __future__ import annotations
 
-from cimorl.algorithms.base import Algorithm, build_algorithm, register, registered
+from cimorl.algorithms.base import Algorithm
+from cimorl.algorithms.config import ModelConfig
+from cimorl.algorithms.registry import (
+    AlgorithmEntry,
+    get_algorithm,
+    register,
+    registered,
+    to_config,
+)
 
-# importing the modules registers their builders
-from cimorl.algorithms import cimorl as _cimorl  # noqa: F401  isort: skip
-from cimorl.algorithms import momappo as _momappo  # noqa: F401  isort: skip
+from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig  # isort: skip
+from cimorl.algorithms.cimorl import CIMORL, CIMORLConfig  # isort: skip
+from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig  # isort: skip
 
-__all__ = ["Algorithm", "build_algorithm", "register", "registered"]
+__all__ = [
+    "CIMORL",
+    "MOMAPPO",
+    "Algorithm",
+    "AlgorithmEntry",
+    "CIMORLConfig",
+    "MOMAPPOConfig",
+    "ModelConfig",
+    "PPOAlgorithm",
+    "PPOConfig",
+    "build_algorithm",
+    "get_algorithm",
+    "register",
+    "registered",
+    "to_config",
+]
+
+
+def build_algorithm(config, env, model, **kwargs) -> Algorithm:
+    """The registered algorithm ``config.algorithm`` built for ``env`` (the untransformed env).
+
+    Args:
+        config: the algorithm's config (``DictConfig``, mapping or its dataclass).
+        env: the untransformed env.
+        model: the :class:`ModelConfig` (or mapping).
+        **kwargs: ``seed``, ``total_iterations``, ``device``.
+    """
+    entry = get_algorithm(
+        config["algorithm"] if not hasattr(config, "algorithm") else config.algorithm
+    )
+    return entry.cls(to_config(entry.config_cls, config), env, model, **kwargs)

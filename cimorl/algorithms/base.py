@@ -1,146 +1,111 @@
-"""What the training app needs from an algorithm, and the registry of builders."""
+"""What a training loop needs from an algorithm: acting modules, env transforms, ``update(batch)``.
+
+An algorithm owns its networks, losses, optimisers and schedules; the loop only collects batches,
+hands them to :meth:`Algorithm.update` and runs its hooks (evaluation, logging, checkpoints). An
+on-policy algorithm updates on the batch it is given; an off-policy one keeps a replay buffer,
+extends it with the batch and samples its own minibatches inside ``update`` (see
+``docs/architecture.md``), so both fit the same loop.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+import abc
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torch import nn
-from torchrl.envs import EnvBase, Transform
-from torchrl.objectives import LossModule
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import Transform
 
-from cimorl.modules import (
-    CIMORLModules,
-    make_attack_defend_modules,
-    make_flat_modules,
-    make_resource_modules,
-)
+from cimorl.errors import ConfigError
+from cimorl.modules import CIMORLModules
 from cimorl.objectives import ParetoArchive
 
-__all__ = ["Algorithm", "build_algorithm", "make_group_modules", "register", "registered"]
+__all__ = ["Algorithm"]
 
 
-@dataclass
-class Algorithm:
-    """An algorithm ready to train: per-group modules and losses, the acting policy, env transforms.
+class Algorithm(abc.ABC):
+    """Base class of the training algorithms.
 
     Attributes:
-        name: the algorithm's name.
-        modules: per group, its modules (teams may share networks).
-        losses: per group, its ``LossModule``; the app sums their ``loss_*`` entries.
-        policy: the module a collector runs (all groups).
-        transforms: env transforms the policy needs (``InitTracker``, primers, weight setters).
-        archive: the Pareto archive shared by the losses (front, utopia, w*).
-        eval_policies: per group, a module acting from ``(group, "weights")`` given by the
-            evaluation (encoder -> actor).
-        prepare: called on each collected batch before the epochs (advantages, archive).
+        config: the algorithm's config dataclass.
+        modules: per group, its modules (groups may share networks).
+        archive: the Pareto archive (front, utopia, the fixed weights ``w*``).
+        policy: the module a collector runs (every group).
+        transforms: env transforms the policy needs (primers, weight setters, ...).
+        iteration: completed updates.
+        total_iterations: the run's number of updates (schedules decay over it).
     """
 
-    name: str
+    #: whether :meth:`update` learns from the batch just collected (True) or from a replay buffer
+    on_policy: ClassVar[bool] = True
+
+    config: Any
     modules: dict[str, CIMORLModules]
-    losses: dict[str, LossModule]
+    archive: ParetoArchive
     policy: TensorDictModuleBase
     transforms: list[Transform]
-    archive: ParetoArchive
-    eval_policies: dict[str, TensorDictModuleBase]
-    prepare: Callable[[TensorDictBase], TensorDictBase] | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
 
-    def parameters(self) -> list[nn.Parameter]:
-        """Every trainable parameter once (shared networks are not repeated)."""
-        seen: dict[int, nn.Parameter] = {}
-        for loss in self.losses.values():
-            for p in loss.parameters():
-                seen.setdefault(id(p), p)
-        return list(seen.values())
+    def __init__(self, config: Any, *, seed: int, total_iterations: int) -> None:
+        if total_iterations < 1:
+            raise ValueError(f"total_iterations must be >= 1, got {total_iterations}")
+        self.config = config
+        self.seed = int(seed)
+        self.total_iterations = int(total_iterations)
+        self.iteration = 0
 
-    def state_dict(self) -> dict[str, Any]:
-        """Networks (through the losses, which hold them), loss buffers and the archive."""
+    # ------------------------------------------------------------------ the loop's side
+    @abc.abstractmethod
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """Learn from one collected batch; return the iteration's diagnostics (floats)."""
+
+    def collector_kwargs(self) -> dict[str, Any]:
+        """Collector options this algorithm relies on (e.g. whole episodes per batch)."""
+        return {}
+
+    @classmethod
+    def check_budget(cls, config: Any, *, num_envs: int, max_steps: int, total_frames: int) -> None:
+        """Raise ``ConfigError`` when the budgets cannot run (before anything is built)."""
+        for name, value in (
+            ("env.num_envs", num_envs),
+            ("env.max_steps", max_steps),
+            ("experiment.total_frames", total_frames),
+        ):
+            if value < 1:
+                raise ConfigError(f"{name} must be >= 1, got {value}")
+
+    # ------------------------------------------------------------------ acting and values
+    @property
+    def groups(self) -> dict[str, int]:
+        """Group name -> number of agents."""
+        return {g: m.n_agents for g, m in self.modules.items()}
+
+    @property
+    def num_objectives(self) -> int:
+        return self.archive.num_objectives
+
+    @abc.abstractmethod
+    def eval_policy(self) -> TensorDictModuleBase:
+        """A module acting (every group) from weights written into ``(group, "weights")``."""
+
+    @abc.abstractmethod
+    def critic_values(self, td: TensorDictBase, weights: torch.Tensor) -> torch.Tensor:
+        """Team mean of ``V_φ(z, w)`` ``[W, K]`` for each of ``weights`` ``[W, K]`` (``td`` of W envs)."""
+
+    def generators(self) -> dict[str, torch.Generator]:
+        """The transforms' own generators (their states make a resumed run exact)."""
         return {
-            "losses": {g: loss.state_dict() for g, loss in self.losses.items()},
-            "archive": self.archive.state_dict(),
+            f"transform_{i}": t.generator
+            for i, t in enumerate(self.transforms)
+            if isinstance(getattr(t, "generator", None), torch.Generator)
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        for g, loss in self.losses.items():
-            loss.load_state_dict(state["losses"][g])
-        self.archive.load_state_dict(state["archive"])
+    # ------------------------------------------------------------------ state
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything to resume exactly: networks (once), loss buffers, archive, optimisers."""
 
-    def critic_values(self, td: TensorDictBase, weights: torch.Tensor) -> torch.Tensor:
-        """Team mean of ``V_φ(z, w)`` ``[W, K]`` for each weight of ``weights`` ``[W, K]``.
-
-        ``td`` is a reset tensordict of ``W`` envs; agent ``j`` of env ``w`` is given weight ``w``.
-        """
-        values = []
-        for g, m in self.modules.items():
-            n = m.n_agents
-            sub = td.clone(False)
-            sub.set((g, "weights"), weights.unsqueeze(-2).expand(*weights.shape[:-1], n, -1))
-            values.append(m.critic(sub)[g, "state_value"])
-        return torch.cat(values, -2).mean(-2)
-
-
-_BUILDERS: dict[str, Callable[..., Algorithm]] = {}
-
-
-def register(name: str) -> Callable[[Callable[..., Algorithm]], Callable[..., Algorithm]]:
-    """Decorator: make ``builder(cfg, env) -> Algorithm`` available as ``algo.loss=name``."""
-
-    def deco(builder: Callable[..., Algorithm]) -> Callable[..., Algorithm]:
-        if name in _BUILDERS:
-            raise ValueError(f"an algorithm named {name!r} is already registered")
-        _BUILDERS[name] = builder
-        return builder
-
-    return deco
-
-
-def registered() -> list[str]:
-    return sorted(_BUILDERS)
-
-
-def build_algorithm(cfg: Any, env: EnvBase) -> Algorithm:
-    """The algorithm ``cfg.algo.loss`` built for ``env`` (the untransformed base env)."""
-    name = cfg.algo.loss
-    if name not in _BUILDERS:
-        raise ValueError(f"unknown algo.loss={name!r}; registered: {registered()}")
-    return _BUILDERS[name](cfg, env)
-
-
-def make_group_modules(cfg: Any, env: EnvBase, weight_mode: str) -> dict[str, CIMORLModules]:
-    """The scenario's modules for every group of ``env`` (shared networks across teams)."""
-    model = cfg.model
-    common = {
-        "features": model.features,
-        "hidden": tuple(model.hidden),
-        "mode": weight_mode,
-        "weights_kwargs": dict(model.weights),
-    }
-    if cfg.env.name == "resource":
-        return {"agents": make_resource_modules(env, normalisation=model.normalisation, **common)}
-    if cfg.env.name == "attack_defend":
-        return make_attack_defend_modules(env, normalisation=model.normalisation, **common)
-    # any other env: the flat encoder per group (PettingZoo path)
-    out: dict[str, CIMORLModules] = {}
-    for g in env.full_action_spec.keys():
-        obs = env.full_observation_spec[g, "observation"]
-        reward = env.full_reward_spec[g, "reward"]
-        action = env.full_action_spec[g, "action"]
-        out[g] = make_flat_modules(
-            observation_size=obs.shape[-1],
-            n_agents=action.shape[-2],
-            num_objectives=reward.shape[-1],
-            action_dim=action.shape[-1],
-            action_spec=action,
-            group=g,
-            **common,
-        )
-    return out
-
-
-def chain(modules: list[TensorDictModuleBase]) -> TensorDictSequential:
-    return TensorDictSequential(*modules)
+    @abc.abstractmethod
+    def load_state_dict(self, state: Mapping[str, Any], *, networks_only: bool = False) -> None:
+        """Restore :meth:`state_dict`; ``networks_only`` loads what acting and evaluating need."""

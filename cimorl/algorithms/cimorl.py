@@ -1,51 +1,67 @@
-"""CIMORL (and its ablations w/o Sync, w/o Clust): weight predictor + CIMORLLoss per group."""
+"""CIMORL (and its ablations w/o Sync, w/o Clust): the weight predictor + one CIMORLLoss per group."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
+from omegaconf import MISSING
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.envs import EnvBase, InitTracker
+from torchrl.envs import InitTracker
+from torchrl.objectives import LossModule
 
-from cimorl.algorithms.base import Algorithm, make_group_modules, register
-from cimorl.objectives import CIMORLLoss, ParetoArchive
+from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig
+from cimorl.algorithms.registry import register
+from cimorl.modules import CIMORLModules
+from cimorl.objectives import CIMORLLoss
+
+__all__ = ["CIMORL", "CIMORLConfig"]
 
 
-@register("cimorl")
-def build_cimorl(cfg: Any, env: EnvBase) -> Algorithm:
-    """Modules with ``algo.weight_mode`` (full | no_sync | no_clust), one CIMORLLoss per group."""
-    a = cfg.algo
-    modules = make_group_modules(cfg, env, a.weight_mode)
-    k = next(iter(modules.values())).num_objectives
-    archive = ParetoArchive(
-        k, capacity=a.archive_capacity, num_weights=a.num_eval_weights, seed=cfg.seed
-    )
-    losses = {}
-    for g, m in modules.items():
-        loss = CIMORLLoss.from_modules(
-            m,
-            archive=archive,
-            clip_epsilon=a.clip_epsilon,
-            entropy_coeff=a.entropy_coef,
-            critic_coeff=a.critic_coef,
-            weights_coeff=a.weights_coef,
-            archive_source=a.archive_source,
+@dataclass
+class CIMORLConfig(PPOConfig):
+    """CIMORL's options on top of the PPO family's."""
+
+    weight_mode: str = MISSING  # full | no_sync | no_clust (the paper's ablations)
+    weights_coeff: float = MISSING  # weight of loss_weights
+    regret_coeff: float = MISSING  # weight of the regret inside loss_weights
+    regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
+
+
+@register("cimorl", CIMORLConfig)
+class CIMORL(PPOAlgorithm):
+    """CIMORL (Sec. IV–V): agents predict their weights with the opinion-dynamics ODE, Eq. (7).
+
+    The collector's policy runs encoder -> weight predictor -> Dirichlet sampler -> actor per
+    group; the loss is :class:`~cimorl.objectives.CIMORLLoss` (PPO-clip on the worst weighted
+    objective, the regret-weighted weight term, the vector critic). ``weight_mode`` selects the
+    ablations (``no_sync``: Ξ straight to the concentration; ``no_clust``: one consensus).
+    """
+
+    config: CIMORLConfig
+
+    def __init__(self, config: CIMORLConfig, *args: Any, **kwargs: Any) -> None:
+        self.weight_mode = config.weight_mode
+        super().__init__(config, *args, **kwargs)
+        self.policy = TensorDictSequential(*[m.policy for m in self.modules.values()])
+        self.transforms = [InitTracker(), *[m.primer() for m in self.modules.values()]]
+
+    def make_loss(self, modules: CIMORLModules) -> LossModule:
+        c = self.config
+        return CIMORLLoss.from_modules(
+            modules,
+            archive=self.archive,
+            weights_coeff=c.weights_coeff,
+            regret_coeff=c.regret_coeff,
+            regret_kind=c.regret_kind,
+            archive_source=c.archive_source,
+            archive_points=c.archive_points,
+            **self.loss_kwargs(),
         )
-        loss.make_value_estimator(gamma=a.gamma, lmbda=a.lmbda)
-        losses[g] = loss
 
-    def prepare(batch):
-        for loss in losses.values():
+    def prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        """Vector GAE, the archive (and utopia) update and the regret of every sample."""
+        for loss in self.losses.values():
             loss.compute_advantage(batch)
         return batch
-
-    return Algorithm(
-        name=a.name,
-        modules=modules,
-        losses=losses,
-        policy=TensorDictSequential(*[m.policy for m in modules.values()]),
-        transforms=[InitTracker(), *[m.primer() for m in modules.values()]],
-        archive=archive,
-        eval_policies={g: TensorDictSequential(m.encoder, m.actor) for g, m in modules.items()},
-        prepare=prepare,
-    )

@@ -1,10 +1,13 @@
 """TensorDict modules of CIMORL: encoders, the weight predictor, policy, critic and builders."""
 
 from cimorl.modules.builders import (
+    AgentNetworks,
     CIMORLModules,
+    encoder_class,
     make_attack_defend_modules,
     make_cimorl_modules,
     make_flat_modules,
+    make_modules,
     make_resource_modules,
 )
 from cimorl.modules.encoders import (
@@ -15,9 +18,11 @@ from cimorl.modules.encoders import (
     normalise_embedding,
 )
 from cimorl.modules.policy import VectorValueHead, WeightConditionedHead, make_actor, make_critic
-from cimorl.modules.weights import OpinionDynamicsWeights, make_weight_sampler
+from cimorl.modules.sampler import make_weight_sampler
+from cimorl.modules.weights import OpinionDynamicsWeights
 
 __all__ = [
+    "AgentNetworks",
     "AttackDefendEncoder",
     "CIMORLModules",
     "DeepSet",
@@ -26,11 +31,13 @@ __all__ = [
     "ResourceEncoder",
     "VectorValueHead",
     "WeightConditionedHead",
+    "encoder_class",
     "make_actor",
     "make_attack_defend_modules",
     "make_cimorl_modules",
     "make_critic",
     "make_flat_modules",
+    "make_modules",
     "make_resource_modules",
     "make_weight_sampler",
     "normalise_embedding",

@@ -1,9 +1,14 @@
-"""Builders that assemble encoder -> weight dynamics -> Dirichlet sampler -> policy (and critic)."""
+"""Builders that assemble encoder -> weight dynamics -> Dirichlet sampler -> policy (and critic).
+
+The trainable networks of an agent type (:class:`AgentNetworks`) are built once; each TorchRL
+group wraps them under its own keys (:class:`CIMORLModules`). Groups that share networks
+(self-play teams) hold the very same ``nn.Module`` objects, re-keyed by :meth:`CIMORLModules.rekeyed`.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from tensordict.nn import (
@@ -13,21 +18,51 @@ from tensordict.nn import (
     TensorDictSequential,
 )
 from torch import nn
-from torchrl.data import TensorSpec
-from torchrl.envs import Compose, InitTracker, TensorDictPrimer
+from torchrl.data import Composite, TensorSpec
+from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer
 from torchrl.modules import ProbabilisticActor
 
-from cimorl.modules.encoders import AttackDefendEncoder, FlatEncoder, ResourceEncoder
+from cimorl._utils import group_key, locate, scenario_of
+from cimorl.modules.encoders import (
+    AttackDefendEncoder,
+    FlatEncoder,
+    Normalisation,
+    ResourceEncoder,
+)
 from cimorl.modules.policy import VectorValueHead, WeightConditionedHead, make_actor, make_critic
-from cimorl.modules.weights import OpinionDynamicsWeights, make_weight_sampler
+from cimorl.modules.sampler import make_weight_sampler
+from cimorl.modules.weights import OpinionDynamicsWeights
 
 __all__ = [
+    "AgentNetworks",
     "CIMORLModules",
+    "encoder_class",
     "make_attack_defend_modules",
     "make_cimorl_modules",
     "make_flat_modules",
+    "make_modules",
     "make_resource_modules",
 ]
+
+
+@dataclass
+class AgentNetworks:
+    """The trainable networks of one agent type, shared by every group that uses them.
+
+    Attributes:
+        encoder: the policy's encoder (its embedding also drives the weight predictor).
+        critic_encoder: the critic's own encoder.
+        head: the weight-conditioned Gaussian head.
+        value_head: the vector critic's head.
+        weights: the weight predictor, keyed for the group that built it; ``None`` for
+            algorithms whose weights are given (MOMAPPO, evaluation with fixed weights).
+    """
+
+    encoder: nn.Module
+    critic_encoder: nn.Module
+    head: WeightConditionedHead
+    value_head: VectorValueHead
+    weights: OpinionDynamicsWeights | None
 
 
 @dataclass
@@ -35,33 +70,97 @@ class CIMORLModules:
     """The parts of one group's CIMORL agent, each a TensorDict module on ``(group, ...)`` keys.
 
     ``policy`` (encoder -> weights -> sampler -> actor) is what a collector runs; the loss calls
-    the parts one by one so that the stored weights are reused instead of resampled.
+    the parts one by one so that the stored weights are reused instead of resampled. ``acting``
+    (encoder -> actor) acts from weights written by someone else (a fixed set, an evaluation).
 
     Attributes:
         group: the TorchRL group the keys live in.
         n_agents: N.
         num_objectives: K.
+        networks: the trainable networks (shared across groups when the teams share).
         encoder: observation -> ``(group, "features")`` [*B, N, K, F], ``(group, "embedding")``.
-        weights: ``OpinionDynamicsWeights`` -> ``(group, "concentration")`` and next states.
-        sampler: ``Dirichlet(concentration)`` -> ``(group, "weights")`` and its log-prob.
+        weights: ``OpinionDynamicsWeights`` -> ``(group, "concentration")`` and next states, or
+            ``None`` when the weights are given.
+        sampler: ``Dirichlet(concentration)`` -> ``(group, "weights")`` and its log-prob
+            (``None`` without a weight predictor).
         actor: features + weights -> ``(group, "loc")``, ``"scale"``, ``"action"``, log-prob.
         critic: observation + weights -> ``(group, "state_value")`` [*B, N, K].
+        action_spec: the group's action spec (kept on the actor).
     """
 
     group: str
     n_agents: int
     num_objectives: int
+    networks: AgentNetworks
     encoder: TensorDictModule
-    weights: OpinionDynamicsWeights
-    sampler: ProbabilisticTensorDictModule
+    weights: OpinionDynamicsWeights | None
+    sampler: ProbabilisticTensorDictModule | None
     actor: ProbabilisticActor
     critic: TensorDictSequential
-    extras: dict[str, Any] = field(default_factory=dict)
+    action_spec: TensorSpec | None = None
+
+    @classmethod
+    def wrap(
+        cls,
+        networks: AgentNetworks,
+        *,
+        group: str,
+        n_agents: int,
+        num_objectives: int,
+        action_spec: TensorSpec | None = None,
+    ) -> CIMORLModules:
+        """Key ``networks`` under ``group`` (the networks are used as they are, not copied)."""
+        weights = networks.weights
+        if weights is not None and weights.concentration_key != group_key(group, "concentration"):
+            weights = weights.rekeyed(group)
+        sampler = None
+        if weights is not None:
+            # deterministic outside an exploration context, like TorchRL's ProbabilisticActor;
+            # collectors sample both the weights and the actions
+            sampler = make_weight_sampler(
+                group=group, default_interaction_type=InteractionType.DETERMINISTIC
+            )
+        return cls(
+            group=group,
+            n_agents=n_agents,
+            num_objectives=num_objectives,
+            networks=networks,
+            encoder=networks.encoder.as_module(group),
+            weights=weights,
+            sampler=sampler,
+            actor=make_actor(networks.head, action_spec, group=group),
+            critic=make_critic(
+                networks.critic_encoder.as_module(group), networks.value_head, group
+            ),
+            action_spec=action_spec,
+        )
+
+    def rekeyed(
+        self, group: str, *, n_agents: int | None = None, action_spec: TensorSpec | None = None
+    ) -> CIMORLModules:
+        """The same networks under another group's keys (parameter sharing across teams)."""
+        return CIMORLModules.wrap(
+            self.networks,
+            group=group,
+            n_agents=self.n_agents if n_agents is None else n_agents,
+            num_objectives=self.num_objectives,
+            action_spec=action_spec,
+        )
 
     @property
     def policy(self) -> TensorDictSequential:
         """The acting chain for collectors: encoder -> weights -> sampler -> actor."""
+        if self.weights is None or self.sampler is None:
+            raise ValueError(
+                f"group {self.group!r} has no weight predictor: act with `acting` and give the "
+                f"weights in ({self.group!r}, 'weights')"
+            )
         return TensorDictSequential(self.encoder, self.weights, self.sampler, self.actor)
+
+    @property
+    def acting(self) -> TensorDictSequential:
+        """Encoder -> actor: acts from ``(group, "weights")`` written by someone else."""
+        return TensorDictSequential(self.encoder, self.actor)
 
     def primer(self, reset_key: str = "_reset") -> TensorDictPrimer:
         """The ``TensorDictPrimer`` of the weight-dynamics states ``x1``/``x2``.
@@ -69,6 +168,8 @@ class CIMORLModules:
         ``reset_key`` is the env's root reset key (wrapped PettingZoo envs also have one per
         group, which TorchRL cannot choose between).
         """
+        if self.weights is None:
+            raise ValueError(f"group {self.group!r} has no weight predictor, hence no states")
         primer = self.weights.make_tensordict_primer(self.n_agents)
         primer.reset_key = reset_key
         return primer
@@ -81,7 +182,7 @@ class CIMORLModules:
         """Parameters by part: ``encoder``, ``weights``, ``actor``, ``critic`` (no duplicates)."""
         return {
             "encoder": list(self.encoder.parameters()),
-            "weights": list(self.weights.parameters()),
+            "weights": [] if self.weights is None else list(self.weights.parameters()),
             "actor": list(self.actor.parameters()),
             "critic": list(self.critic.parameters()),
         }
@@ -97,7 +198,7 @@ def make_cimorl_modules(
     group: str = "agents",
     features: int = 32,
     hidden: Sequence[int] = (32, 32),
-    mode: str = "full",
+    mode: str | None = "full",
     weights_kwargs: dict[str, Any] | None = None,
     share: CIMORLModules | None = None,
 ) -> CIMORLModules:
@@ -112,71 +213,153 @@ def make_cimorl_modules(
         group: key prefix.
         features: F of the encoder (must match what the factory builds).
         hidden: hidden sizes of the policy and critic heads.
-        mode: weight-predictor mode: ``"full"``, ``"no_sync"`` or ``"no_clust"``.
+        mode: weight-predictor mode (``"full"``, ``"no_sync"`` or ``"no_clust"``), or ``None``
+            for no weight predictor (the weights are given, as in MOMAPPO).
         weights_kwargs: more arguments of ``OpinionDynamicsWeights``.
-        share: reuse this group's networks (parameter sharing across teams) and only re-key them.
+        share: reuse this group's networks (parameter sharing across teams) under ``group``.
     """
     if share is not None:
-        enc, crit_enc = share.encoder.module, share.critic[0].module
-        dyn_kwargs = dict(share.extras["weights_kwargs"])
-        weights = OpinionDynamicsWeights(**dyn_kwargs, group=group)
-        weights.load_state_dict(share.weights.state_dict())
-        # share the very same parameters, not a copy
-        for name, p in share.weights.named_parameters():
-            _set_param(weights, name, p)
-        head, value_head = share.actor.module[0].module, share.critic[1].module
-    else:
-        enc, crit_enc = encoder_factory(), encoder_factory()
-        dyn_kwargs = {"num_objectives": num_objectives, "mode": mode, "n_agents": n_agents}
-        dyn_kwargs.update(weights_kwargs or {})
-        weights = OpinionDynamicsWeights(**dyn_kwargs, group=group)
-        head = WeightConditionedHead(num_objectives, features, action_dim, hidden)
-        value_head = VectorValueHead(num_objectives, features, hidden)
-    encoder = enc.as_module(group)
-    critic_encoder = crit_enc.as_module(group)
-    return CIMORLModules(
+        return share.rekeyed(group, n_agents=n_agents, action_spec=action_spec)
+    encoder, critic_encoder = encoder_factory(), encoder_factory()
+    weights = None
+    if mode is not None:
+        kwargs = {"num_objectives": num_objectives, "mode": mode, "n_agents": n_agents}
+        kwargs.update(weights_kwargs or {})
+        weights = OpinionDynamicsWeights(**kwargs, group=group)
+    networks = AgentNetworks(
+        encoder=encoder,
+        critic_encoder=critic_encoder,
+        head=WeightConditionedHead(num_objectives, features, action_dim, hidden),
+        value_head=VectorValueHead(num_objectives, features, hidden),
+        weights=weights,
+    )
+    return CIMORLModules.wrap(
+        networks,
         group=group,
         n_agents=n_agents,
         num_objectives=num_objectives,
-        encoder=encoder,
-        weights=weights,
-        # deterministic outside an exploration context, like TorchRL's ProbabilisticActor;
-        # collectors sample both the weights and the actions
-        sampler=make_weight_sampler(
-            group=group, default_interaction_type=InteractionType.DETERMINISTIC
-        ),
-        actor=make_actor(head, action_spec, group=group),
-        critic=make_critic(critic_encoder, value_head, group=group),
-        extras={"weights_kwargs": dyn_kwargs},
+        action_spec=action_spec,
     )
 
 
-def _set_param(module: nn.Module, name: str, param: nn.Parameter) -> None:
-    *path, leaf = name.split(".")
-    for p in path:
-        module = getattr(module, p)
-    setattr(module, leaf, param)
+def encoder_class(env: EnvBase) -> type:
+    """The encoder an env's scenario names (``Scenario.encoder``), else :class:`FlatEncoder`."""
+    path = getattr(scenario_of(env), "encoder", None)
+    return FlatEncoder if path is None else locate(path)
 
 
-def _group_spec(env, group: str):
-    return env.full_action_spec[group, "action"] if env is not None else None
+def _group_signature(env: EnvBase, group: str) -> tuple:
+    """What two groups must agree on to share networks: per-agent observation shapes, d and K."""
+    prefix = len(env.full_observation_spec[group].shape)  # [*B, N]
+    obs = env.full_observation_spec[group, "observation"]
+    if isinstance(obs, Composite):
+        leaves = tuple((k, tuple(obs[k].shape[prefix:])) for k in obs.keys(True, True))
+    else:
+        leaves = (("observation", tuple(obs.shape[prefix:])),)
+    return (
+        leaves,
+        env.full_action_spec[group, "action"].shape[-1],
+        env.full_reward_spec[group, "reward"].shape[-1],
+    )
+
+
+def make_modules(
+    env: EnvBase,
+    *,
+    features: int = 32,
+    hidden: Sequence[int] = (32, 32),
+    normalisation: Normalisation = "minmax",
+    mode: str | None = "full",
+    weights_kwargs: dict[str, Any] | None = None,
+    share_parameters: bool = True,
+    encoder: type | None = None,
+) -> dict[str, CIMORLModules]:
+    """CIMORL modules for every group of ``env`` (an untransformed env: its specs give every size).
+
+    The encoder is the one the env's scenario names (:func:`encoder_class`), or ``encoder``;
+    any env without one gets :class:`FlatEncoder` over its flattened observation leaves. With
+    ``share_parameters`` groups whose per-agent specs agree (the teams of a self-play scenario)
+    share one set of networks; the first group builds them.
+
+    Args:
+        env: the env whose groups get modules (groups in the order of its action spec).
+        features: F.
+        hidden: hidden sizes of every MLP.
+        normalisation: how the encoder's scores become Ξ.
+        mode: weight-predictor mode, or ``None`` for none (see :func:`make_cimorl_modules`).
+        weights_kwargs: more arguments of ``OpinionDynamicsWeights``.
+        share_parameters: share networks between groups with the same per-agent specs.
+        encoder: an encoder class with ``for_env(env, group, features=, hidden=,
+            normalisation=)``, overriding the scenario's.
+
+    Examples:
+        >>> from cimorl.envs import AttackDefendEnv
+        >>> modules = make_modules(AttackDefendEnv(num_envs=2, seed=0, n_teams=3, n_agents=2))
+        >>> list(modules), modules["team_0"].networks is modules["team_2"].networks
+        (['team_0', 'team_1', 'team_2'], True)
+    """
+    cls = encoder or encoder_class(env)
+    out: dict[str, CIMORLModules] = {}
+    built: dict[tuple, CIMORLModules] = {}
+    for group in env.full_action_spec.keys():
+        action_spec = env.full_action_spec[group, "action"]
+        signature = _group_signature(env, group)
+        first = built.get(signature) if share_parameters else None
+        out[group] = make_cimorl_modules(
+            lambda g=group: cls.for_env(
+                env, g, features=features, hidden=hidden, normalisation=normalisation
+            ),
+            n_agents=action_spec.shape[-2],
+            num_objectives=env.full_reward_spec[group, "reward"].shape[-1],
+            action_dim=action_spec.shape[-1],
+            action_spec=action_spec,
+            group=group,
+            features=features,
+            hidden=hidden,
+            mode=mode,
+            weights_kwargs=weights_kwargs,
+            share=first,
+        )
+        built.setdefault(signature, out[group])
+    return out
+
+
+def _from_sizes(
+    encoder_cls: type,
+    dim: int,
+    *,
+    n_agents: int,
+    num_objectives: int,
+    features: int = 32,
+    hidden: Sequence[int] = (32, 32),
+    normalisation: Normalisation = "minmax",
+    **kwargs: Any,
+) -> CIMORLModules:
+    """One group's modules from sizes alone (no env): ``encoder_cls(dim, features, hidden, ...)``."""
+    return make_cimorl_modules(
+        lambda: encoder_cls(dim, features, hidden, normalisation),
+        n_agents=n_agents,
+        num_objectives=num_objectives,
+        action_dim=dim,
+        features=features,
+        hidden=hidden,
+        **kwargs,
+    )
 
 
 def make_resource_modules(
-    env=None,
+    env: EnvBase | None = None,
     *,
     n_agents: int | None = None,
     n_consumers: int | None = None,
     dim: int | None = None,
-    features: int = 32,
-    hidden: Sequence[int] = (32, 32),
-    mode: str = "full",
-    normalisation: str = "minmax",
-    weights_kwargs: dict[str, Any] | None = None,
+    **kwargs: Any,
 ) -> CIMORLModules:
     """CIMORL modules for the multi-resource assignment scenario (K = n_consumers + 2).
 
-    Sizes come from ``env`` (a ``ResourceAssignmentEnv``) or from the keyword arguments.
+    Sizes come from ``env`` (a ``ResourceAssignmentEnv``: :func:`make_modules`, whose keyword
+    options ``features``, ``hidden``, ``normalisation``, ``mode``, ``weights_kwargs`` are
+    accepted) or from the keyword arguments.
 
     Examples:
         >>> from cimorl.envs import ResourceAssignmentEnv
@@ -189,61 +372,46 @@ def make_resource_modules(
         (torch.Size([4, 3, 5, 6]), torch.Size([4, 3, 5, 2]))
     """
     if env is not None:
-        cfg = env.scenario.config
-        n_agents, n_consumers, dim = cfg.n_agents, cfg.n_consumers, cfg.dim
+        return make_modules(env, encoder=ResourceEncoder, **kwargs)["agents"]
     if None in (n_agents, n_consumers, dim):
         raise ValueError("give env= or all of n_agents, n_consumers and dim")
-    return make_cimorl_modules(
-        lambda: ResourceEncoder(dim, features, hidden, normalisation),
-        n_agents=n_agents,
-        num_objectives=n_consumers + 2,
-        action_dim=dim,
-        action_spec=_group_spec(env, "agents"),
-        features=features,
-        hidden=hidden,
-        mode=mode,
-        weights_kwargs=weights_kwargs,
+    return _from_sizes(
+        ResourceEncoder, dim, n_agents=n_agents, num_objectives=n_consumers + 2, **kwargs
     )
 
 
 def make_attack_defend_modules(
-    env=None,
+    env: EnvBase | None = None,
     *,
     n_teams: int | None = None,
     n_agents: int | None = None,
     dim: int | None = None,
-    features: int = 32,
-    hidden: Sequence[int] = (32, 32),
-    mode: str = "full",
-    normalisation: str = "minmax",
-    weights_kwargs: dict[str, Any] | None = None,
     share_parameters: bool = True,
+    **kwargs: Any,
 ) -> dict[str, CIMORLModules]:
     """CIMORL modules for every team of the attacker–defender scenario (K = n_teams objectives).
 
-    With ``share_parameters`` (self-play, the default) all teams use the same networks.
+    With ``share_parameters`` (self-play, the default) all teams use the same networks. Sizes
+    come from ``env`` (:func:`make_modules` and its keyword options) or the keyword arguments.
     """
     if env is not None:
-        cfg = env.scenario.config
-        n_teams, n_agents, dim = cfg.n_teams, cfg.n_agents, cfg.dim
+        return make_modules(
+            env, encoder=AttackDefendEncoder, share_parameters=share_parameters, **kwargs
+        )
     if None in (n_teams, n_agents, dim):
         raise ValueError("give env= or all of n_teams, n_agents and dim")
     out: dict[str, CIMORLModules] = {}
     first = None
     for t in range(n_teams):
         group = f"team_{t}"
-        out[group] = make_cimorl_modules(
-            lambda: AttackDefendEncoder(dim, features, hidden, normalisation),
+        out[group] = _from_sizes(
+            AttackDefendEncoder,
+            dim,
             n_agents=n_agents,
             num_objectives=n_teams,
-            action_dim=dim,
-            action_spec=_group_spec(env, group),
             group=group,
-            features=features,
-            hidden=hidden,
-            mode=mode,
-            weights_kwargs=weights_kwargs,
             share=first if share_parameters else None,
+            **kwargs,
         )
         first = first or out[group]
     return out
@@ -252,26 +420,20 @@ def make_attack_defend_modules(
 def make_flat_modules(
     *,
     observation_size: int,
-    n_agents: int,
     num_objectives: int,
-    action_dim: int,
-    action_spec: TensorSpec | None = None,
-    group: str = "agents",
     features: int = 32,
     hidden: Sequence[int] = (32, 32),
-    mode: str = "full",
-    weights_kwargs: dict[str, Any] | None = None,
+    normalisation: Normalisation = "minmax",
+    **kwargs: Any,
 ) -> CIMORLModules:
-    """CIMORL modules with the scenario-independent ``FlatEncoder`` (flat PettingZoo observations)."""
+    """CIMORL modules with the scenario-independent ``FlatEncoder`` (flat PettingZoo observations).
+
+    ``kwargs`` are those of :func:`make_cimorl_modules` (``n_agents``, ``action_dim``, ...).
+    """
     return make_cimorl_modules(
-        lambda: FlatEncoder(observation_size, num_objectives, features, hidden),
-        n_agents=n_agents,
+        lambda: FlatEncoder(observation_size, num_objectives, features, hidden, normalisation),
         num_objectives=num_objectives,
-        action_dim=action_dim,
-        action_spec=action_spec,
-        group=group,
         features=features,
         hidden=hidden,
-        mode=mode,
-        weights_kwargs=weights_kwargs,
+        **kwargs,
     )

@@ -2,7 +2,7 @@
 
 Each scenario encoder turns one agent's observation (a nested TensorDict of masked sets) into
 objective-specific features ``[*B, N, K, F]`` and the preference embedding Ξ ``[*B, N, K]``
-(Eq. Xi-def, min–max normalised to [0, 1] per agent, or a softmax). Sets are aggregated with
+(Eq. (6), min–max normalised to [0, 1] per agent, or a softmax). Sets are aggregated with
 ``Φ = φ2(Σ_j m_j φ1(x_j))``; masked entries are removed with ``torch.where`` before the sum, so
 an agent's output does not change when what it cannot see changes.
 
@@ -13,6 +13,7 @@ objectives): the encoder scales to other numbers of consumers or teams without n
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -20,6 +21,8 @@ import torch
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import Composite
+from torchrl.envs import EnvBase
 
 __all__ = [
     "AttackDefendEncoder",
@@ -111,6 +114,20 @@ class _ObjectiveEncoder(nn.Module):
         if normalisation not in ("minmax", "softmax"):
             raise ValueError(f"normalisation must be 'minmax' or 'softmax', got {normalisation!r}")
         self.normalisation = normalisation
+
+    @classmethod
+    def for_env(
+        cls,
+        env: EnvBase,
+        group: str,
+        *,
+        features: int = 32,
+        hidden: Sequence[int] = (32, 32),
+        normalisation: Normalisation = "minmax",
+    ) -> _ObjectiveEncoder:
+        """This encoder for ``group`` of ``env``: the spatial dim is the action's size."""
+        dim = env.full_action_spec[group, "action"].shape[-1]
+        return cls(dim, features, hidden, normalisation)
 
     def _finish(
         self, parts: list[tuple[torch.Tensor, torch.Tensor]]
@@ -273,21 +290,24 @@ class AttackDefendEncoder(_ObjectiveEncoder):
 
 
 class FlatEncoder(_ObjectiveEncoder):
-    """Scenario-independent encoder: one MLP over a flat observation [*B, N, D] -> K objectives.
+    """Scenario-independent encoder: one MLP over the flattened observation [*B, N, D] -> K objectives.
 
     The Appendix's alternative ("a unified MLP g can directly extract fixed-dimensional objective
-    features from the complete observation vector"), for PettingZoo envs with flat ``Box``
-    observations.
+    features from the complete observation vector"), for envs without an encoder of their own: a
+    flat PettingZoo ``Box`` observation, or the leaves of a nested observation flattened and
+    concatenated in spec order (booleans as 0/1).
 
     Args:
-        in_features: D.
+        in_features: D, the size of the concatenated observation.
         num_objectives: K.
         features: F.
         hidden: hidden sizes.
         normalisation: ``"minmax"`` or ``"softmax"``.
+        leaf_dims: number of trailing (per-agent) dims of each observation leaf, in the order
+            they are passed to ``forward``; default one flat leaf.
+        observation_keys: the leaves read by :meth:`as_module`, relative to
+            ``(group, "observation")``; default the observation itself (a flat tensor).
     """
-
-    observation_keys = ()
 
     def __init__(
         self,
@@ -296,13 +316,61 @@ class FlatEncoder(_ObjectiveEncoder):
         features: int = 32,
         hidden: Sequence[int] = (32, 32),
         normalisation: Normalisation = "minmax",
+        leaf_dims: Sequence[int] = (1,),
+        observation_keys: Sequence[NestedKey] = (),
     ) -> None:
         super().__init__(normalisation)
         self.num_objectives, self.features = num_objectives, features
+        self.leaf_dims = tuple(int(d) for d in leaf_dims)
+        self.observation_keys = tuple(observation_keys)
         self.body = mlp(in_features, num_objectives * features, hidden, out_activation=True)
         self.score = nn.Linear(features, 1)
 
-    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    @classmethod
+    def for_env(
+        cls,
+        env: EnvBase,
+        group: str,
+        *,
+        features: int = 32,
+        hidden: Sequence[int] = (32, 32),
+        normalisation: Normalisation = "minmax",
+    ) -> FlatEncoder:
+        """The flat encoder of ``group`` sized from ``env``'s observation and reward specs."""
+        spec = env.full_observation_spec[group, "observation"]
+        num_objectives = env.full_reward_spec[group, "reward"].shape[-1]
+        prefix = len(env.full_observation_spec[group].shape)  # [*B, N]
+        if not isinstance(spec, Composite):
+            return cls(spec.shape[-1], num_objectives, features, hidden, normalisation)
+        keys = [k for k in spec.keys(True, True)]
+        shapes = [spec[k].shape[prefix:] for k in keys]
+        size = sum(math.prod(s) for s in shapes)
+        return cls(
+            size,
+            num_objectives,
+            features,
+            hidden,
+            normalisation,
+            leaf_dims=[len(s) for s in shapes],
+            observation_keys=keys,
+        )
+
+    def forward(self, *leaves: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if len(leaves) != len(self.leaf_dims):
+            raise ValueError(
+                f"FlatEncoder expects {len(self.leaf_dims)} observation leaves, got {len(leaves)}"
+            )
+        flat = [x.to(torch.get_default_dtype()) if not x.is_floating_point() else x for x in leaves]
+        if len(flat) == 1 and self.leaf_dims == (1,):
+            observation = flat[0]
+        else:
+            observation = torch.cat(
+                [
+                    x.flatten(x.ndim - d) if d else x.unsqueeze(-1)
+                    for x, d in zip(flat, self.leaf_dims, strict=True)
+                ],
+                -1,
+            )
         f = self.body(observation).unflatten(-1, (self.num_objectives, self.features))
         return self._finish([(f, self.score(f).squeeze(-1))])
 
@@ -313,7 +381,9 @@ class FlatEncoder(_ObjectiveEncoder):
         embedding_key: NestedKey | None = None,
         observation_key: NestedKey | None = None,
     ) -> TensorDictModule:
-        """As a ``TensorDictModule`` reading the flat ``(group, "observation")`` tensor."""
+        """As a ``TensorDictModule`` reading ``(group, "observation")`` (or its leaves)."""
+        if self.observation_keys:
+            return super().as_module(group, features_key, embedding_key, observation_key)
         return TensorDictModule(
             self,
             in_keys=[observation_key or (group, "observation")],

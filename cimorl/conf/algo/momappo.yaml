@@ -1,8 +1,8 @@
 # MOMAPPO (MOMAland baseline): MAPPO on the linear scalarisation, weights from a fixed set.
 defaults:
-  - cimorl
+  - momappo_schema
+  - _base/ppo@_here_
   - _self_
 name: momappo
-loss: momappo
-weight_mode: no_sync
+algorithm: momappo
 num_policy_weights: 10

@@ -1,9 +1,11 @@
+# Multi-team attacker-defender (paper Sec. VII-B): one attack objective per opponent, defence.
 defaults:
   - env_schema
   - _self_
 name: attack_defend
+_target_: cimorl.envs:AttackDefendEnv
 num_envs: 8
 max_steps: 250
-options:
+options:  # AttackDefendConfig fields
   n_teams: 4
   n_agents: 5

@@ -3,7 +3,9 @@ defaults:
   - env_schema
   - _self_
 name: pettingzoo
-num_envs: 1  # PettingZoo envs are unbatched; more workers via experiment.collector_workers
+_target_: cimorl.envs:make_pettingzoo_env
+num_envs: 1  # copies of the (unbatched) PettingZoo env, stacked by a SerialEnv
 max_steps: 250
-import_path: cimorl.envs:ResourceAssignmentParallelEnv
-kwargs: {}
+options:
+  import_path: cimorl.envs:ResourceAssignmentParallelEnv
+  kwargs: {}

@@ -4,4 +4,5 @@ defaults:
 features: 32
 hidden: [32, 32]
 normalisation: minmax
+share_parameters: true
 weights: {}

@@ -8,35 +8,15 @@ from pathlib import Path
 
 import pytest
 import yaml
+from _common import TINY, make_cfg
 from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from cimorl.config import register_configs
-from cimorl.train import ConfigError, Trainer, train
+from cimorl.errors import ConfigError
+from cimorl.training import Experiment, make_env_factory, train
 
-register_configs()
-
-TINY = [
-    "env.num_envs=2",
-    "env.max_steps=10",
-    "algo.frames_per_batch=20",
-    "algo.minibatch_size=10",
-    "algo.epochs=1",
-    "algo.num_eval_weights=16",
-    "experiment.total_frames=40",
-    "experiment.eval_weights=4",
-    "experiment.kmeans_clusters=4",
-    "experiment.progress=false",
-    "experiment.checkpoint_every=1",
-]
-SMALL_TEAMS = ["env.num_envs=2", "+env.options.n_teams=2", "env.options.n_agents=2"]
-CONF = Path(__file__).resolve().parents[1] / "cimorl" / "conf"
-
-
-def make_cfg(*overrides: str):
-    with initialize_config_module("cimorl.conf", version_base="1.3"):
-        return compose("config", overrides=[*TINY, *overrides])
+CONF = Path(__file__).resolve().parents[2] / "cimorl" / "conf"
 
 
 def check_run(out: Path, summary: dict) -> None:
@@ -75,13 +55,12 @@ def test_pettingzoo_path_trains_through_the_wrapper(tmp_path):
     cfg = make_cfg(
         "env=pettingzoo",
         "env.num_envs=1",
-        "+env.kwargs.n_agents=3",
+        "+env.options.kwargs.n_agents=3",
         "algo.frames_per_batch=10",
         "experiment.total_frames=20",
         "experiment.eval_weights=2",
     )
-    trainer = Trainer(cfg, tmp_path)
-    summary = trainer.train()
+    summary = Experiment(cfg, tmp_path).run()
     assert summary["frames"] == 20
     assert (tmp_path / "metrics.json").exists()
 
@@ -89,11 +68,11 @@ def test_pettingzoo_path_trains_through_the_wrapper(tmp_path):
 def test_pettingzoo_env_without_vector_rewards_is_refused(tmp_path):
     cfg = make_cfg(
         "env=pettingzoo",
-        "env.import_path=cimorl.testing:ChaseParallelEnv",
-        "+env.kwargs.n_objectives=null",
+        "env.options.import_path=cimorl.testing:ChaseParallelEnv",
+        "+env.options.kwargs.n_objectives=null",
     )
     with pytest.raises(ConfigError, match="no vector reward"):
-        Trainer(cfg, tmp_path)
+        Experiment(cfg, tmp_path)
 
 
 def test_unknown_keys_and_options_stop_before_training():
@@ -134,33 +113,33 @@ def test_checkpoint_from_another_config_is_refused(tmp_path):
     train(make_cfg(), tmp_path / "a")
     cfg = make_cfg("model.features=8", f"experiment.resume={tmp_path / 'a' / 'checkpoint.pt'}")
     with pytest.raises(ConfigError, match=r"different config in \['model'\]"):
-        Trainer(cfg, tmp_path / "b")
+        Experiment(cfg, tmp_path / "b")
+
+
+def _yaml_layers(group: str, name: str) -> dict:
+    """The config file ``group/name`` with its defaults merged in the order Hydra applies them."""
+    data = yaml.safe_load((CONF / group / f"{name}.yaml").read_text())
+    merged: dict = {}
+    for entry in data.get("defaults", []):
+        if entry == "_self_" or entry.endswith("_schema"):
+            continue
+        merged.update(_yaml_layers(group, entry.removesuffix("@_here_")))
+    merged.update({k: v for k, v in data.items() if k != "defaults"})
+    return merged
 
 
 @pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo"])
 def test_composition_equals_the_yaml(algo):
     with initialize_config_module("cimorl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"algo={algo}"])
-    chain = []
-    name = algo
-    while True:
-        data = yaml.safe_load((CONF / "algo" / f"{name}.yaml").read_text())
-        chain.append({k: v for k, v in data.items() if k != "defaults"})
-        parents = [d for d in data.get("defaults", []) if d not in ("_self_", "algo_schema")]
-        if not parents:
-            break
-        name = parents[0]
-    expected = {}
-    for layer in reversed(chain):
-        expected.update(layer)
-    assert OmegaConf.to_container(cfg.algo) == expected
+    assert OmegaConf.to_container(cfg.algo) == _yaml_layers("algo", algo)
 
 
 def _cli(*args: str, cwd: Path) -> str:
     import subprocess
     import sys
 
-    cmd = [sys.executable, "-m", "cimorl.train", *args, *TINY]
+    cmd = [sys.executable, "-m", "cimorl.apps.train", *args, *TINY]
     done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     return done.stdout
@@ -189,17 +168,12 @@ def test_submitit_local_launcher_runs(tmp_path):
 @pytest.mark.parametrize("collector", ["multi", "distributed"])
 def test_multi_process_collectors_start_two_workers(collector, tmp_path):
     cfg = make_cfg(f"experiment.collector={collector}", "experiment.collector_workers=2")
-    trainer = Trainer(cfg, tmp_path)
-    summary = trainer.train()
+    summary = Experiment(cfg, tmp_path).run()
     assert summary["frames"] == 40
     assert (tmp_path / "metrics.json").exists()
 
 
-def test_wandb_logger_runs_offline(tmp_path, monkeypatch):
-    for var in ("WANDB_DIR", "WANDB_CACHE_DIR", "WANDB_CONFIG_DIR", "WANDB_DATA_DIR"):
-        monkeypatch.setenv(var, str(tmp_path / "wandb_home"))
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
+def test_wandb_logger_runs_offline(quiet_wandb, tmp_path):
     summary = train(make_cfg("logger=wandb"), tmp_path)
     assert math.isfinite(summary["final"]["hypervolume"])
     runs = list((tmp_path).rglob("offline-run-*"))
@@ -209,19 +183,19 @@ def test_wandb_logger_runs_offline(tmp_path, monkeypatch):
 def test_a_failing_run_keeps_its_last_checkpoint_intact(tmp_path, monkeypatch):
     import torch
 
-    trainer = Trainer(make_cfg("experiment.total_frames=60"), tmp_path)
-    real_update = trainer._update
+    experiment = Experiment(make_cfg("experiment.total_frames=60"), tmp_path)
+    real_update = experiment.algorithm.update
 
     def update(batch):
-        if trainer.iteration == 2:
+        if experiment.state.iteration == 2:
             raise RuntimeError("boom")
         return real_update(batch)
 
-    monkeypatch.setattr(trainer, "_update", update)
+    monkeypatch.setattr(experiment.algorithm, "update", update)
     with pytest.raises(RuntimeError, match="boom"):
-        trainer.train()
+        experiment.run()
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
-    assert state["iteration"] == 1 and state["frames"] == 20
+    assert state["run"]["iteration"] == 1 and state["run"]["frames"] == 20
     assert not list(tmp_path.glob("*.tmp"))
     resumed = train(
         make_cfg("experiment.total_frames=60", f"experiment.resume={tmp_path / 'checkpoint.pt'}"),
@@ -233,36 +207,35 @@ def test_a_failing_run_keeps_its_last_checkpoint_intact(tmp_path, monkeypatch):
 def test_identical_weights_get_identical_evaluation_returns(tmp_path):
     import torch
 
-    trainer = Trainer(make_cfg(), tmp_path)
-    trainer.eval_weights = torch.full((4, 6), 1 / 6)
-    returns = trainer.evaluate()["returns"]
+    experiment = Experiment(make_cfg(), tmp_path)
+    experiment.evaluator.weights = torch.full((4, 6), 1 / 6)
+    returns = experiment.evaluate()["returns"]
     assert all(r == returns[0] for r in returns)  # only the weight may change a return
 
 
 def test_batches_must_hold_whole_episodes(tmp_path):
     with pytest.raises(ConfigError, match=r"multiple of env.num_envs x env.max_steps"):
-        Trainer(make_cfg("algo.frames_per_batch=30"), tmp_path)
+        Experiment(make_cfg("algo.frames_per_batch=30"), tmp_path)
     with pytest.raises(ConfigError, match="collector_workers"):
-        Trainer(
+        Experiment(
             make_cfg("env.num_envs=3", "algo.frames_per_batch=30", "experiment.collector=multi"),
             tmp_path,
         )
     with pytest.raises(ConfigError, match="eval_weights"):
-        Trainer(make_cfg("experiment.eval_weights=64"), tmp_path)
+        Experiment(make_cfg("experiment.eval_weights=64"), tmp_path)
 
 
 def test_pettingzoo_copies_differ_and_building_them_leaves_the_global_rng_alone():
     import torch
 
     from cimorl.envs import ResourceAssignmentParallelEnv
-    from cimorl.train import make_env_factory
 
     torch.manual_seed(0)
     expected = torch.rand(2)
     torch.manual_seed(0)
     ResourceAssignmentParallelEnv()
     assert torch.equal(torch.rand(2), expected)
-    env = make_env_factory(make_cfg("env=pettingzoo", "env.num_envs=3"))(3, 0)
+    env = make_env_factory(make_cfg("env=pettingzoo", "env.num_envs=3").env)(3, 0)
     obs = env.reset()["agents", "observation"]  # [3, N, D]
     assert not torch.equal(obs[0], obs[1]) and not torch.equal(obs[1], obs[2])
     env.close()

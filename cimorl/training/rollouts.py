@@ -12,30 +12,12 @@ from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
-from torchrl.envs import EnvBase
+from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.envs import EnvBase, TransformedEnv
 
-__all__ = ["FixedWeights", "evaluate_fixed_weights", "same_start"]
+from cimorl.envs import FixedWeights
 
-
-class FixedWeights(TensorDictModuleBase):
-    """Writes given per-env weights ``[E, K]`` to ``(group, "weights")`` ``[E, N, K]`` of every group."""
-
-    def __init__(self, weights: torch.Tensor, groups: dict[str, int]) -> None:
-        super().__init__()
-        if weights.ndim != 2:
-            raise ValueError(f"weights must be [num_envs, K], got {list(weights.shape)}")
-        self.weights = weights
-        self.groups = groups
-        self.in_keys = []
-        self.out_keys = [(g, "weights") for g in groups]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        w = self.weights.to(tensordict.device) if tensordict.device is not None else self.weights
-        batch = tensordict.batch_size
-        for g, n in self.groups.items():
-            tensordict.set((g, "weights"), w.reshape(*batch, 1, w.shape[-1]).expand(*batch, n, -1))
-        return tensordict
+__all__ = ["evaluate_fixed_weights", "same_start"]
 
 
 def same_start(env: EnvBase, td: TensorDictBase, starts: int) -> TensorDictBase:
@@ -43,7 +25,8 @@ def same_start(env: EnvBase, td: TensorDictBase, starts: int) -> TensorDictBase:
 
     Every weight is then evaluated from the same ``starts`` initial states, so that differences
     between weights' returns come from the weights, not from the draw of the initial state. Envs
-    without a privileged ``"state"`` (wrapped PettingZoo envs) keep their own draws.
+    without a privileged ``"state"`` (wrapped PettingZoo envs) keep their own draws. ``env`` is
+    the base env (a ``TransformedEnv`` passes only its state-spec keys on to reset).
     """
     state = td.get("state", None)
     if not isinstance(state, TensorDictBase):
@@ -55,7 +38,7 @@ def same_start(env: EnvBase, td: TensorDictBase, starts: int) -> TensorDictBase:
 @torch.no_grad()
 def evaluate_fixed_weights(
     make_env: Callable[[int], EnvBase],
-    policies: dict[str, Callable[[TensorDictBase], TensorDictBase]],
+    policy: Callable[[TensorDictBase], TensorDictBase],
     weights: torch.Tensor,
     max_steps: int,
     seed: int = 0,
@@ -67,8 +50,9 @@ def evaluate_fixed_weights(
 
     Args:
         make_env: builds the evaluation env with the given number of envs (``W * episodes``).
-        policies: per group, a module ``td -> td`` that reads ``(group, "weights")`` (set here)
-            and writes ``(group, "action")`` — e.g. encoder followed by actor.
+        policy: a module ``td -> td`` that reads every group's ``(group, "weights")`` (written
+            here by :class:`~cimorl.envs.FixedWeights`) and writes its ``(group, "action")``,
+            e.g. :meth:`Algorithm.eval_policy <cimorl.algorithms.Algorithm.eval_policy>`.
         weights: ``[W, K]`` evaluation weights.
         max_steps: episode length.
         seed: env seed, the same for every evaluation so that they are comparable.
@@ -82,22 +66,21 @@ def evaluate_fixed_weights(
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     w = weights.shape[0]
-    env = make_env(w * episodes)
-    env.set_seed(seed)
-    groups = {g: env.full_action_spec[g, "action"].shape[-2] for g in policies}
-    setter = FixedWeights(weights.repeat_interleave(episodes, 0), groups)  # env = (weight, episode)
+    base = make_env(w * episodes)
+    base.set_seed(seed)
+    # env = (weight, episode): every episode of a weight gets that weight
+    env = TransformedEnv(base, FixedWeights(weights.repeat_interleave(episodes, 0)))
+    groups = list(env.full_action_spec.keys())
     td = env.reset()
-    if env.batch_size:
-        td = same_start(env, td, episodes)
+    if env.batch_size:  # the base env branches from the shared starts; the weights stay
+        td.update(same_start(base, td, episodes))
     total = None
     positions = []
     with set_interaction_type(InteractionType.DETERMINISTIC):
         for _ in range(max_steps):
-            setter(td)
-            for policy in policies.values():
-                policy(td)
+            policy(td)
             td = env.step(td)
-            rewards = torch.cat([td["next", g, "reward"] for g in policies], -2)  # [W*E, N, K]
+            rewards = torch.cat([td["next", g, "reward"] for g in groups], -2)  # [W*E, N, K]
             total = rewards if total is None else total + rewards
             state = td.get(("next", "state"), None)
             if isinstance(state, TensorDict) and "pos" in state.keys():

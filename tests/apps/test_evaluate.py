@@ -12,27 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from _common import make_cfg
 
-from cimorl.config import register_configs
-from cimorl.evaluate import FILES, evaluate_checkpoint, main
-from cimorl.train import ConfigError, train
+from cimorl.apps.evaluate import main
+from cimorl.errors import ConfigError
+from cimorl.training import FILES, evaluate_checkpoint, train
 
-register_configs()
-
-TINY = [  # tests/test_train.py's, with one collector iteration
-    "env.num_envs=2",
-    "env.max_steps=10",
-    "algo.frames_per_batch=20",
-    "algo.minibatch_size=10",
-    "algo.epochs=1",
-    "algo.num_eval_weights=16",
-    "experiment.total_frames=20",
-    "experiment.eval_weights=4",
-    "experiment.kmeans_clusters=4",
-    "experiment.progress=false",
-    "experiment.checkpoint_every=1",
-]
+ONE_ITERATION = ["experiment.total_frames=20"]
 RUNS = {  # both algorithms, and both scenarios' regions in the trajectory plot; K = 4 and 2
     "cimorl": ["algo=cimorl", "env.options.n_agents=3", "env.options.n_consumers=2"],
     "momappo": [
@@ -50,8 +36,7 @@ METRICS = ("hypervolume", "expected_utility", "sparsity", "spacing", "diversity"
 def checkpoints(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for name, overrides in RUNS.items():
-        with initialize_config_module("cimorl.conf", version_base="1.3"):
-            cfg = compose("config", overrides=[*TINY, *overrides])
+        cfg = make_cfg(*ONE_ITERATION, *overrides)
         run = tmp_path_factory.mktemp(name)
         train(cfg, run)
         out[name] = run / "checkpoint.pt"
@@ -130,7 +115,7 @@ def test_console_form_runs_as_a_module(checkpoints, tmp_path):
         [
             sys.executable,
             "-m",
-            "cimorl.evaluate",
+            "cimorl.apps.evaluate",
             f"checkpoint={checkpoints['momappo']}",
             f"out={out}",
             "eval_weights=2",

@@ -1,0 +1,309 @@
+"""The PPO family (CIMORL, its ablations, MOMAPPO): one builder, one update, one hook per variant.
+
+:class:`PPOAlgorithm` builds per-group modules (:func:`~cimorl.modules.make_modules`), one loss
+per group with every option of :class:`PPOConfig` routed to it, one Adam over every parameter,
+a linear learning-rate decay and the α* schedule of Eq. (12), and runs the paper's update:
+``epochs`` passes of shuffled minibatches over the whole collected batch. A variant overrides
+:meth:`PPOAlgorithm.make_loss`, :meth:`PPOAlgorithm.prepare`, :attr:`PPOAlgorithm.weight_mode`
+and its acting parts.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from omegaconf import MISSING
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule
+
+from cimorl.algorithms.base import Algorithm
+from cimorl.algorithms.config import ModelConfig
+from cimorl.algorithms.registry import to_config
+from cimorl.errors import ConfigError
+from cimorl.modules import CIMORLModules, make_modules
+from cimorl.objectives import ParetoArchive
+
+__all__ = ["PPOAlgorithm", "PPOConfig"]
+
+#: the parts of :class:`~cimorl.modules.AgentNetworks` that hold parameters
+_NETWORK_PARTS = ("encoder", "critic_encoder", "head", "value_head", "weights")
+
+
+@dataclass
+class PPOConfig:
+    """Hyperparameters of the PPO family (the paper's training-parameter table; defaults in YAML)."""
+
+    name: str = MISSING  # a label: run directories, plots, summaries
+    algorithm: str = MISSING  # the registered algorithm (cimorl/algorithms/registry.py)
+    gamma: float = MISSING
+    lmbda: float = MISSING  # GAE lambda
+    frames_per_batch: int = MISSING  # rollout buffer (env steps x envs)
+    minibatch_size: int = MISSING
+    epochs: int = MISSING
+    lr: float = MISSING
+    lr_final_fraction: float = MISSING  # linear decay of the learning rate to lr * this
+    max_grad_norm: float = MISSING
+    # loss options (MultiObjectivePPOLoss)
+    clip_epsilon: float = MISSING
+    entropy_coeff: float = MISSING
+    critic_coeff: float = MISSING
+    expert_coeff: float = MISSING
+    use_expert: bool = MISSING  # the batch must carry expert_loc / expert_scale
+    normalize_advantage: bool = MISSING
+    loss_critic_type: str = MISSING  # l2 | l1 | smooth_l1
+    # Pareto archive and evaluation weights
+    num_eval_weights: int = MISSING  # |w*| (the paper: 500)
+    archive_capacity: int = MISSING
+    archive_source: str = MISSING  # value_target (GAE targets) | value (critic outputs)
+    archive_points: int = MISSING  # per-agent value vectors inserted per batch, at most
+    rho: float = MISSING  # augmented Tchebycheff rho of the expected utility
+
+
+class PPOAlgorithm(Algorithm):
+    """Multi-agent PPO on a multi-objective loss, one loss per group on (possibly shared) networks.
+
+    Args:
+        config: a :class:`PPOConfig` (or a subclass's) dataclass, ``DictConfig`` or mapping.
+        env: the untransformed env (its specs size every network).
+        model: a :class:`~cimorl.algorithms.config.ModelConfig` (or mapping).
+
+    Keyword Args:
+        seed: seeds the archive's ``w*`` and the variants' own generators (not torch's global RNG:
+            network initialisation draws from it, so seed it first for a reproducible run).
+        total_iterations: the number of updates of the run (lr and α* decay over it).
+        device: where the networks, losses and archive live.
+    """
+
+    config: PPOConfig
+    #: ``OpinionDynamicsWeights`` mode of the modules, or ``None`` for none (weights are given)
+    weight_mode: str | None = "full"
+
+    def __init__(
+        self,
+        config: PPOConfig,
+        env: EnvBase,
+        model: ModelConfig | Mapping[str, Any],
+        *,
+        seed: int = 0,
+        total_iterations: int = 1,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        super().__init__(config, seed=seed, total_iterations=total_iterations)
+        model = to_config(ModelConfig, model)
+        c = self.config
+        self.device = torch.device(device)
+        self.modules = make_modules(
+            env,
+            features=model.features,
+            hidden=tuple(model.hidden),
+            normalisation=model.normalisation,
+            mode=self.weight_mode,
+            weights_kwargs=dict(model.weights),
+            share_parameters=model.share_parameters,
+        )
+        k = {m.num_objectives for m in self.modules.values()}
+        if len(k) != 1:
+            raise ConfigError(f"every group must have the same number of objectives, got {k}")
+        self.archive = ParetoArchive(
+            k.pop(), capacity=c.archive_capacity, num_weights=c.num_eval_weights, seed=seed
+        )
+        self.losses: dict[str, LossModule] = {}
+        for group, m in self.modules.items():
+            loss = self.make_loss(m)
+            loss.make_value_estimator(gamma=c.gamma, lmbda=c.lmbda)
+            self.losses[group] = loss.to(self.device)
+        self.archive.to(self.device)
+        self.params = self.parameters()
+        self.optimiser = torch.optim.Adam(self.params, lr=c.lr)
+        self.scheduler = torch.optim.lr_scheduler.LinearLR(
+            self.optimiser,
+            start_factor=1.0,
+            end_factor=c.lr_final_fraction,
+            total_iters=self.total_iterations,
+        )
+
+    # ------------------------------------------------------------------ variant hooks
+    @abc.abstractmethod
+    def make_loss(self, modules: CIMORLModules) -> LossModule:
+        """The loss of one group (its options from :meth:`loss_kwargs`)."""
+
+    @abc.abstractmethod
+    def prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        """Advantages (and archive updates) of a collected ``[*B, T]`` batch, in place."""
+
+    def loss_kwargs(self) -> dict[str, Any]:
+        """The :class:`~cimorl.objectives.MultiObjectivePPOLoss` options of the config."""
+        c = self.config
+        return {
+            "clip_epsilon": c.clip_epsilon,
+            "entropy_coeff": c.entropy_coeff,
+            "critic_coeff": c.critic_coeff,
+            "expert_coeff": c.expert_coeff,
+            "use_expert": c.use_expert,
+            "normalize_advantage": c.normalize_advantage,
+            "loss_critic_type": c.loss_critic_type,
+        }
+
+    # ------------------------------------------------------------------ budgets
+    @classmethod
+    def check_budget(
+        cls, config: PPOConfig, *, num_envs: int, max_steps: int, total_frames: int
+    ) -> None:
+        super().check_budget(
+            config, num_envs=num_envs, max_steps=max_steps, total_frames=total_frames
+        )
+        c = config
+        if c.frames_per_batch < 1 or total_frames < c.frames_per_batch:
+            raise ConfigError(
+                f"experiment.total_frames ({total_frames}) must be >= algo.frames_per_batch "
+                f"({c.frames_per_batch}) >= 1"
+            )
+        if c.minibatch_size < 1 or c.epochs < 1:
+            raise ConfigError("algo.minibatch_size and algo.epochs must be >= 1")
+        episode_frames = num_envs * max_steps
+        if c.frames_per_batch % episode_frames:
+            raise ConfigError(
+                f"algo.frames_per_batch ({c.frames_per_batch}) must be a multiple of env.num_envs x "
+                f"env.max_steps ({num_envs} x {max_steps} = {episode_frames}): the "
+                "collector resets every env at the start of a batch, so a batch must hold whole "
+                "episodes; change one of the three"
+            )
+
+    def collector_kwargs(self) -> dict[str, Any]:
+        # on-policy batches of whole episodes: every env restarts at the start of a batch
+        return {"reset_at_each_iter": True}
+
+    # ------------------------------------------------------------------ update
+    def parameters(self) -> list[nn.Parameter]:
+        """Every trainable parameter once (shared networks are not repeated), in loss order."""
+        seen: dict[int, nn.Parameter] = {}
+        for loss in self.losses.values():
+            for p in loss.parameters():
+                seen.setdefault(id(p), p)
+        return list(seen.values())
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """``epochs`` passes of shuffled minibatches over ``batch`` (a ``[*B, T]`` rollout).
+
+        Returns the iteration's diagnostics: every ``loss_*`` summed over groups and averaged over
+        minibatches, the other loss outputs averaged over groups too (vector ones as
+        ``name_i``), ``grad_norm`` (before clipping), ``lr`` and ``archive_size``.
+        """
+        c = self.config
+        with torch.no_grad():
+            self.prepare(batch)
+        for loss in self.losses.values():  # alpha*: 1 -> 0 over the run
+            loss.anneal_alpha(self.iteration, max(1, self.total_iterations - 1))
+        data = batch.reshape(-1)
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(c.epochs):
+            perm = torch.randperm(data.shape[0], device=data.device)
+            for idx in perm.split(c.minibatch_size):
+                total = self._minibatch_loss(data[idx], sums)
+                self.optimiser.zero_grad(set_to_none=True)
+                total.backward()
+                grad = torch.nn.utils.clip_grad_norm_(self.params, c.max_grad_norm)
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad)
+                self.optimiser.step()
+                count += 1
+        self.scheduler.step()
+        self.iteration += 1
+        groups = len(self.losses)
+        # losses: summed over groups (the objective minimised); diagnostics: averaged over them
+        row = {
+            k: v / count if k.startswith("loss_") or k == "grad_norm" else v / (count * groups)
+            for k, v in sums.items()
+        }
+        row["lr"] = self.optimiser.param_groups[0]["lr"]
+        row["archive_size"] = len(self.archive)
+        return row
+
+    def _minibatch_loss(self, minibatch: TensorDictBase, sums: dict[str, float]) -> torch.Tensor:
+        """Sum of every group's ``loss_*``; every output is added to ``sums`` (floats)."""
+        total: Any = 0.0
+        for loss in self.losses.values():
+            out = loss(minibatch)
+            for key, value in out.items():
+                if key.startswith("loss_"):
+                    total = total + value
+                flat = value.detach().float().reshape(-1)
+                names = [key] if flat.numel() == 1 else [f"{key}_{i}" for i in range(flat.numel())]
+                for name, v in zip(names, flat.tolist(), strict=True):
+                    sums[name] = sums.get(name, 0.0) + v
+        return total
+
+    # ------------------------------------------------------------------ acting and values
+    def eval_policy(self) -> TensorDictModuleBase:
+        return TensorDictSequential(*[m.acting for m in self.modules.values()])
+
+    @torch.no_grad()
+    def critic_values(self, td: TensorDictBase, weights: torch.Tensor) -> torch.Tensor:
+        values = []
+        for g, m in self.modules.items():
+            sub = td.clone(False)
+            w = weights.to(sub.device) if sub.device is not None else weights
+            sub.set((g, "weights"), w.unsqueeze(-2).expand(*w.shape[:-1], m.n_agents, -1))
+            values.append(m.critic(sub)[self.losses[g].tensor_keys.value])
+        return torch.cat(values, -2).mean(-2)
+
+    # ------------------------------------------------------------------ state
+    def _unique_networks(self) -> dict[str, Any]:
+        """Each distinct :class:`~cimorl.modules.AgentNetworks`, under the first group using it."""
+        out: dict[str, Any] = {}
+        seen: set[int] = set()
+        for g, m in self.modules.items():
+            if id(m.networks) not in seen:
+                seen.add(id(m.networks))
+                out[g] = m.networks
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "networks": {
+                g: {
+                    part: getattr(nets, part).state_dict()
+                    for part in _NETWORK_PARTS
+                    if getattr(nets, part) is not None
+                }
+                for g, nets in self._unique_networks().items()
+            },
+            "loss_buffers": {
+                g: {k: v.clone() for k, v in loss.named_buffers(recurse=False)}
+                for g, loss in self.losses.items()
+            },
+            "archive": self.archive.state_dict(),
+            "optimiser": self.optimiser.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "iteration": self.iteration,
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any], *, networks_only: bool = False) -> None:
+        nets = self._unique_networks()
+        saved = state["networks"]
+        if set(saved) != set(nets):
+            raise ConfigError(
+                f"the checkpoint holds networks for groups {sorted(saved)}, this algorithm for "
+                f"{sorted(nets)}: it was trained on another scenario or with other sharing"
+            )
+        for g, networks in nets.items():
+            for part in _NETWORK_PARTS:
+                module = getattr(networks, part)
+                if module is not None:
+                    module.load_state_dict(saved[g][part])
+        self.archive.load_state_dict(state["archive"])
+        if networks_only:
+            return
+        for g, loss in self.losses.items():
+            for name, value in state["loss_buffers"][g].items():
+                getattr(loss, name).copy_(value)
+        self.optimiser.load_state_dict(state["optimiser"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.iteration = int(state["iteration"])

@@ -1,0 +1,78 @@
+"""The registry of algorithms: a name -> (algorithm class, config dataclass), filled by decorators.
+
+A new algorithm is one file that defines its config dataclass and its class and decorates the class
+with :func:`register`, plus one YAML in ``cimorl/conf/algo/`` whose ``algorithm`` field names it;
+nothing else switches on its name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, is_dataclass
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from cimorl.errors import ConfigError
+
+__all__ = ["AlgorithmEntry", "get_algorithm", "register", "registered", "to_config"]
+
+
+@dataclass(frozen=True)
+class AlgorithmEntry:
+    """One registered algorithm: its name, class and config dataclass."""
+
+    name: str
+    cls: type
+    config_cls: type
+
+
+_REGISTRY: dict[str, AlgorithmEntry] = {}
+
+
+def register(name: str, config: type) -> Callable[[type], type]:
+    """Class decorator: make the algorithm available as ``algo.algorithm=name`` with schema ``config``."""
+    if not is_dataclass(config):
+        raise TypeError(f"register({name!r}): config must be a dataclass, got {config!r}")
+
+    def deco(cls: type) -> type:
+        if name in _REGISTRY and _REGISTRY[name].cls is not cls:
+            raise ValueError(f"an algorithm named {name!r} is already registered")
+        _REGISTRY[name] = AlgorithmEntry(name, cls, config)
+        return cls
+
+    return deco
+
+
+def registered() -> dict[str, AlgorithmEntry]:
+    """Every registered algorithm, by name."""
+    return dict(sorted(_REGISTRY.items()))
+
+
+def get_algorithm(name: str) -> AlgorithmEntry:
+    """The entry registered as ``name``; a ``ConfigError`` listing the known names otherwise."""
+    if name not in _REGISTRY:
+        raise ConfigError(f"unknown algo.algorithm={name!r}; registered: {sorted(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def to_config(config_cls: type, config: Any) -> Any:
+    """A config dataclass instance from a dataclass, a ``DictConfig`` or a mapping, validated.
+
+    Missing fields, unknown fields and values of the wrong type raise ``ConfigError`` naming them.
+    """
+    if isinstance(config, config_cls):
+        return config
+    data = (
+        OmegaConf.to_container(config, resolve=True)
+        if OmegaConf.is_config(config)
+        else dict(config)
+        if isinstance(config, Mapping)
+        else config
+    )
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(config_cls), data)
+        return OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"{config_cls.__name__}: {err}".split("\n    full_key")[0]) from None

@@ -1,0 +1,68 @@
+"""``cimorl-eval``: evaluate a ``cimorl-train`` checkpoint (``python -m cimorl.apps.evaluate``).
+
+Run ``cimorl-eval checkpoint=outputs/.../checkpoint.pt``. Options: ``out=DIR`` (default
+``outputs/eval/<date>/<time>``), ``eval_weights=N`` (the first N weights of w*), ``seed=S`` (env
+seed of the evaluation), ``device=cpu``, ``normalise=true`` (metrics on min-max normalised fronts)
+and ``ref_point=[...]`` (hypervolume reference point). The output dir gets ``metrics.json``,
+``front.png``, ``normalised_returns.png``, ``trajectories.png`` and ``weights.png``
+(``docs/evaluation.md``).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from cimorl.apps.config import register_configs
+from cimorl.errors import ConfigError
+from cimorl.training import evaluate_checkpoint
+
+__all__ = ["main"]
+
+log = logging.getLogger("cimorl.evaluate")
+
+
+@hydra.main(version_base="1.3", config_path="pkg://cimorl.conf", config_name="eval")
+def _app(cfg: DictConfig) -> None:
+    out = Path(HydraConfig.get().runtime.output_dir)
+    overrides = {
+        name: cfg[key]
+        for key, name in (("eval_weights", "eval_weights"), ("seed", "eval_seed"))
+        if cfg[key] is not None
+    }
+    if cfg.device is not None:
+        overrides["device"] = cfg.device
+    ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
+    try:
+        r = evaluate_checkpoint(
+            cfg.checkpoint, out, normalise=cfg.normalise, ref_point=ref, **overrides
+        )
+    except ConfigError as err:
+        log.error("cimorl-eval: %s", err)
+        raise SystemExit(2) from None
+    lines = [
+        f"cimorl-eval {r['algo']} on {r['env']} ({r['frames']} frames, "
+        f"{len(r['returns'])} weights, seed {r['eval_seed']})"
+    ]
+    for part in ("rollouts", "critic"):
+        if r[part] is not None:
+            m = r[part]
+            lines.append(
+                f"  {part + ':':9} hypervolume {m['hypervolume']:.4g}, expected utility "
+                f"{m['expected_utility']:.4g}, cardinality {m['cardinality']}"
+            )
+    print("\n".join([*lines, f"  outputs in {out}"]))
+
+
+def main() -> None:
+    """Console entry: ``cimorl-eval checkpoint=PATH [out=DIR] [eval_weights=N] [seed=S]``."""
+    register_configs()
+    _app()
+
+
+if __name__ == "__main__":
+    main()

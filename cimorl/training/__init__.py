@@ -1,0 +1,60 @@
+"""Training and evaluation runs: env factories, the loop and its hooks, checkpoints, evaluation.
+
+* :class:`Experiment` / :func:`train`: one ``cimorl-train`` run wired from a config;
+* :class:`Trainer`: collection -> ``algorithm.update`` -> hooks (on- and off-policy alike);
+* :class:`Evaluator`, :func:`evaluate_fixed_weights`: the paper's evaluation protocol;
+* :func:`load_policy`, :func:`load_checkpoint`, :func:`save_checkpoint`;
+* :func:`evaluate_checkpoint`: what ``cimorl-eval`` runs.
+
+Nothing here imports Hydra: the entry points in :mod:`cimorl.apps` compose the configs.
+"""
+
+from __future__ import annotations
+
+from cimorl.errors import ConfigError
+from cimorl.training.checkpoint import load_checkpoint, load_policy, save_checkpoint
+from cimorl.training.checkpoint_eval import FILES, evaluate_checkpoint
+from cimorl.training.collectors import EnvMaker, make_collector
+from cimorl.training.config import (
+    EnvConfig,
+    EvalConfig,
+    ExperimentConfig,
+    LoggerConfig,
+    ModelConfig,
+    TrainConfig,
+)
+from cimorl.training.envs import make_env_factory
+from cimorl.training.evaluator import Evaluator, worst_return
+from cimorl.training.experiment import Experiment, train
+from cimorl.training.logging import make_logger
+from cimorl.training.rollouts import evaluate_fixed_weights, same_start
+from cimorl.training.trainer import STOP, LoopState, Trainer, training_returns
+
+__all__ = [
+    "FILES",
+    "STOP",
+    "ConfigError",
+    "EnvConfig",
+    "EnvMaker",
+    "EvalConfig",
+    "Evaluator",
+    "Experiment",
+    "ExperimentConfig",
+    "LoggerConfig",
+    "LoopState",
+    "ModelConfig",
+    "TrainConfig",
+    "Trainer",
+    "evaluate_checkpoint",
+    "evaluate_fixed_weights",
+    "load_checkpoint",
+    "load_policy",
+    "make_collector",
+    "make_env_factory",
+    "make_logger",
+    "same_start",
+    "save_checkpoint",
+    "train",
+    "training_returns",
+    "worst_return",
+]

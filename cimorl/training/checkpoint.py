@@ -1,0 +1,122 @@
+"""Checkpoints: written atomically, read with clear errors, and loaded onto any env.
+
+A checkpoint holds the run's config, the algorithm's :meth:`~cimorl.algorithms.Algorithm.state_dict`
+(networks once, loss buffers, the archive once, optimisers, schedules), the loop's counters and
+history, and the RNG states that make a resumed run exact. :func:`load_policy` rebuilds a trained
+algorithm from it onto another env (another team size, a real-vehicle env) without a logger, a
+collector or touching torch's global RNG.
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs import EnvBase
+
+from cimorl.algorithms import Algorithm, build_algorithm
+from cimorl.errors import ConfigError
+from cimorl.training.envs import make_env_factory
+
+__all__ = ["CHECKPOINT_FORMAT", "load_checkpoint", "load_policy", "save_checkpoint"]
+
+#: the layout version written into every checkpoint
+CHECKPOINT_FORMAT = 2
+_REQUIRED = ("format", "config", "algorithm", "run")
+
+
+def save_checkpoint(path: Path | str, state: dict[str, Any]) -> Path:
+    """Write ``state`` to ``path`` through a temporary file and a rename (never half-written)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    try:
+        torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: Path | str) -> dict[str, Any]:
+    """Read a ``cimorl-train`` checkpoint; a ``ConfigError`` says why a file is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"checkpoint {str(path)!r} does not exist (or is not a file)")
+    if not zipfile.is_zipfile(path):  # what torch.save writes
+        raise ConfigError(
+            f"{str(path)!r} is not a cimorl-train checkpoint (not a torch file, or truncated)"
+        )
+    try:  # torch.load does not check the archive's checksums: a flipped byte loads as garbage
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (OSError, zipfile.BadZipFile) as err:
+        bad = f"({err})"
+    if bad is not None:
+        raise ConfigError(
+            f"{str(path)!r} is not a readable cimorl-train checkpoint (corrupt: member {bad} "
+            "fails its checksum)"
+        )
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a corrupt archive fails in many ways inside torch.load
+        raise ConfigError(
+            f"{str(path)!r} is not a readable cimorl-train checkpoint (corrupt or truncated: "
+            f"{type(err).__name__}: {err})"
+        ) from None
+    if not isinstance(state, dict) or any(k not in state for k in _REQUIRED):
+        raise ConfigError(f"{str(path)!r} is not a cimorl-train checkpoint (no config or models)")
+    if state["format"] != CHECKPOINT_FORMAT:
+        raise ConfigError(
+            f"{str(path)!r} has checkpoint format {state['format']}, this cimorl reads "
+            f"{CHECKPOINT_FORMAT}"
+        )
+    return state
+
+
+def load_policy(
+    path: Path | str | dict[str, Any],
+    env: EnvBase | None = None,
+    *,
+    device: torch.device | str = "cpu",
+) -> Algorithm:
+    """The trained algorithm of a checkpoint, rebuilt onto ``env``, ready to act and evaluate.
+
+    The returned algorithm has ``.policy`` (acting, with ``.transforms`` to append to ``env``),
+    ``.eval_policy()`` (acting from given weights), ``.critic_values`` and ``.archive``
+    (utopia, ``w*``). Networks are set-based, so ``env`` may have other team sizes than the
+    training env, as long as the objectives and the per-agent observation leaves match.
+
+    Args:
+        path: a checkpoint path, or a checkpoint already read by :func:`load_checkpoint`.
+        env: the untransformed env to act in; default one env of the checkpoint's own config.
+        device: where the networks go.
+
+    Raises:
+        ConfigError: not a checkpoint, or ``env`` does not fit the trained networks.
+    """
+    state = path if isinstance(path, dict) else load_checkpoint(path)
+    config = OmegaConf.create(state["config"])
+    with torch.random.fork_rng(devices=[]):  # building initialises networks: keep the user's RNG
+        if env is None:
+            env = make_env_factory(config.env, device)(1, 0)
+        try:
+            algorithm = build_algorithm(
+                config.algo, env, config.model, seed=config.seed, total_iterations=1, device=device
+            )
+        except (KeyError, ValueError, RuntimeError) as err:
+            raise ConfigError(
+                f"the checkpoint's algorithm cannot be built on this env: {err}"
+            ) from None
+    try:
+        algorithm.load_state_dict(state["algorithm"], networks_only=True)
+    except (KeyError, RuntimeError) as err:
+        raise ConfigError(
+            f"the checkpoint's networks do not fit this env ({type(err).__name__}: "
+            f"{str(err).splitlines()[0]})"
+        ) from None
+    return algorithm

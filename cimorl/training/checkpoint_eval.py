@@ -1,0 +1,252 @@
+"""Evaluating a checkpoint (what ``cimorl-eval`` runs): metrics JSON and four plots.
+
+The checkpoint's algorithm is rebuilt with :func:`~cimorl.training.checkpoint.load_policy` (no
+trainer, logger or collector) and evaluated with the run's own :class:`Evaluator` settings.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.envs import Compose, TransformedEnv
+
+from cimorl._utils import scenario_of
+from cimorl.algorithms import Algorithm
+from cimorl.errors import ConfigError
+from cimorl.metrics import front_from_returns, normalised_returns, pareto_metrics, reference_point
+from cimorl.training.checkpoint import load_checkpoint, load_policy
+from cimorl.training.envs import EnvFactory, make_env_factory
+from cimorl.training.evaluator import Evaluator, worst_return
+from cimorl.training.report import objective_names, to_jsonable
+
+__all__ = ["FILES", "evaluate_checkpoint"]
+
+#: the files written into the output dir, by what they show
+FILES = {
+    "metrics": "metrics.json",
+    "front": "front.png",
+    "normalised_returns": "normalised_returns.png",
+    "trajectories": "trajectories.png",
+    "weights": "weights.png",
+}
+#: ``experiment.*`` fields of the run's config an evaluation may override
+OVERRIDABLE = ("eval_weights", "eval_seed", "eval_episodes", "kmeans_clusters", "device")
+
+
+def evaluate_checkpoint(
+    path: Path | str,
+    out_dir: Path | str,
+    *,
+    normalise: bool = False,
+    ref_point: list[float] | None = None,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint; write ``metrics.json`` and the plots of :data:`FILES` to ``out_dir``.
+
+    The returns come from :class:`~cimorl.training.evaluator.Evaluator`: one deterministic
+    episode per evaluation weight ``w*`` with the weights fixed, and the critic's front ``V_φ``
+    over all of ``w*`` pruned by k-means. The trajectory and weight plots come from one more
+    episode (one env, seeded), acted by the algorithm's own policy: CIMORL's weight predictor
+    chooses the weights, MOMAPPO draws them from its fixed set.
+
+    Reference points: without ``normalise``, the rollouts use ``ref_point`` or else the run's own
+    (fixed at its first evaluation, so the numbers compare with its ``metrics.json``), and the
+    critic front (discounted values, another scale) one derived from its points
+    (``min - 10 % of the range - 1e-3``). With ``normalise``, each front is min-max normalised
+    over its own points and both use ``ref_point`` or else the derived one.
+
+    Args:
+        path: a ``checkpoint.pt`` written by ``cimorl-train``.
+        out_dir: output dir (created).
+        normalise: compute the metrics on min-max normalised fronts.
+        ref_point: ``[K]`` hypervolume reference point, see above.
+        **overrides: ``experiment.*`` fields of the run's config (:data:`OVERRIDABLE`), e.g.
+            ``eval_weights=64``, ``eval_seed=3``, ``device="cpu"``.
+
+    Returns:
+        What ``metrics.json`` holds: ``checkpoint, algo, env, seed, frames, iterations,
+        eval_seed, objectives [K], weights [W, K], returns [W, K], rollouts, critic`` (the
+        :func:`~cimorl.metrics.pareto_metrics` of each front, reference point and normalisation
+        included; ``critic`` is ``None`` for envs without a batched reset),
+        ``normalised_returns`` (``low``, ``high`` [K] and ``values`` [W, K] of the bar plot),
+        ``episode`` (seed, steps, team return, where the plotted weights come from) and
+        ``files`` (name -> path, ``None`` for a plot that could not be drawn).
+
+    Raises:
+        ConfigError: a missing or foreign checkpoint, an unknown override.
+
+    Examples:
+        >>> result = evaluate_checkpoint("run/checkpoint.pt", "eval", eval_seed=3)  # doctest: +SKIP
+        >>> result["rollouts"]["hypervolume"], result["critic"]["hypervolume"]  # doctest: +SKIP
+    """
+    from cimorl.plots import plot_front, plot_normalised_returns
+
+    path, out = Path(path), Path(out_dir)
+    state = load_checkpoint(path)
+    cfg = OmegaConf.create(state["config"])
+    for key, value in overrides.items():
+        if key not in OVERRIDABLE:
+            raise ConfigError(f"unknown evaluation option {key!r}; options: {list(OVERRIDABLE)}")
+        cfg.experiment[key] = value
+    x = cfg.experiment
+    make_env = make_env_factory(cfg.env, x.device)
+    algorithm = load_policy(state, make_env(1, x.eval_seed), device=x.device)
+    if not 1 <= x.eval_weights <= algorithm.archive.weights.shape[0]:
+        raise ConfigError(
+            f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
+            "(the evaluation weights are the first points of w*)"
+        )
+    run_ref = state["run"].get("ref_point")
+    evaluator = Evaluator(
+        make_env,
+        algorithm.archive.weights[: x.eval_weights].clone(),
+        max_steps=cfg.env.max_steps,
+        seed=x.eval_seed,
+        episodes=x.eval_episodes,
+        kmeans_clusters=x.kmeans_clusters,
+        rho=cfg.algo.rho,
+        ref_point=run_ref,
+        worst=worst_return(make_env(1, x.eval_seed), cfg.env.max_steps),
+        cluster_seed=cfg.seed,
+    )
+    ev = evaluator.evaluate(
+        algorithm, iteration=state["run"]["iteration"], frames=state["run"]["frames"]
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    episode, files = _episode_plots(algorithm, make_env, cfg, out)
+    weights = evaluator.weights.cpu().numpy()
+    returns = np.asarray(ev["returns"])  # [W, K]
+    names = objective_names(make_env(1, x.eval_seed), returns.shape[1])
+    own_ref = None if normalise else evaluator.ref_point  # the run's own lives in raw units
+    rollouts = _front_metrics(
+        returns, weights, ref_point if ref_point is not None else own_ref, normalise
+    )
+    fronts = {"rollouts, w fixed per w*": front_from_returns(returns)}
+    critic = None
+    if "critic_front" in ev:
+        critic_front = np.asarray(ev["critic_front"])
+        critic = _front_metrics(critic_front, weights, ref_point if normalise else None, normalise)
+        fronts["critic V_φ over w*, k-means"] = critic_front
+    title = f"{cfg.algo.name} on {cfg.env.name}"
+    files["front"] = plot_front(fronts, out / FILES["front"], objective_names=names, title=title)
+    files["normalised_returns"] = plot_normalised_returns(
+        {cfg.algo.name: returns}, out / FILES["normalised_returns"], names, title=title
+    )
+    result = {
+        "checkpoint": str(path.resolve()),
+        "algo": cfg.algo.name,
+        "env": cfg.env.name,
+        "seed": cfg.seed,
+        "frames": state["run"]["frames"],
+        "iterations": state["run"]["iteration"],
+        "eval_seed": x.eval_seed,
+        "objectives": names,
+        "weights": weights,
+        "returns": returns,
+        "rollouts": rollouts,
+        "critic": critic,
+        "normalised_returns": {
+            "low": returns.min(0),
+            "high": returns.max(0),
+            "values": normalised_returns({"runs": returns})["runs"],
+        },
+        "episode": episode,
+        "files": {k: None if v is None else str(v) for k, v in files.items()},
+    }
+    result["files"]["metrics"] = str(out / FILES["metrics"])
+    result = to_jsonable(result)
+    (out / FILES["metrics"]).write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _front_metrics(
+    points: np.ndarray, weights: np.ndarray, ref: Any = None, normalise: bool = False
+) -> dict[str, Any]:
+    """:func:`pareto_metrics` with a derived reference point when ``ref`` is ``None``."""
+    bounds = None
+    space = points
+    if normalise:
+        low, high = points.min(0), points.max(0)
+        high = np.where(high > low, high, low + 1.0)  # a constant objective maps to 0
+        bounds, space = (low, high), (points - low) / (high - low)
+    ref = reference_point(space) if ref is None else np.asarray(ref, dtype=np.float64)
+    return pareto_metrics(points, weights, ref, bounds, reference=ref)
+
+
+def _plot_regions(env: Any, state: TensorDictBase) -> list[dict[str, Any]]:
+    """The scenario's regions (``Scenario.regions``) as the trajectory plot draws them."""
+    scenario = scenario_of(env)
+    if scenario is None:
+        return []
+    out, labelled = [], set()
+    for i, region in enumerate(scenario.regions(state)):
+        kind = region.get("kind", "region")
+        entry = {"center": region["center"], "radius": region["radius"]}
+        if kind == "home":  # one colour per team, as its agents
+            entry.update(color=f"C{i}", label=region.get("label"))
+        else:  # regions of one kind in one colour, with one legend entry
+            entry["color"] = "tab:gray"
+            if kind not in labelled:
+                entry["label"] = f"{kind} regions"
+                labelled.add(kind)
+        out.append(entry)
+    return out
+
+
+@torch.no_grad()
+def _episode_plots(
+    algorithm: Algorithm, make_env: EnvFactory, cfg: Any, out: Path
+) -> tuple[dict[str, Any], dict[str, Path | None]]:
+    """One deterministic episode of the acting policy: ``trajectories.png`` and ``weights.png``."""
+    from cimorl.plots import plot_trajectories, plot_weight_trajectories
+
+    seed = cfg.experiment.eval_seed
+    base = make_env(1, seed)
+    env = TransformedEnv(base, Compose(*[t.clone() for t in algorithm.transforms]))
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        td = env.rollout(cfg.env.max_steps, algorithm.policy, break_when_any_done=True)[0]  # [T]
+    groups = list(algorithm.modules)
+    names = objective_names(base, algorithm.num_objectives)
+    rewards = torch.cat([td["next", g, "reward"] for g in groups], -2)  # [T, N, K]
+    learnt = all((g, "concentration") in td.keys(True) for g in groups)
+    key = "concentration" if learnt else "weights"
+    episode = {
+        "seed": seed,
+        "steps": td.shape[0],
+        "team_return": rewards.sum(0).mean(0),
+        "weights_source": (
+            "concentration of the weight predictor (its mean weights)"
+            if learnt
+            else "fixed weights: this algorithm has no weight predictor"
+        ),
+    }
+    files: dict[str, Path | None] = {
+        "weights": plot_weight_trajectories(
+            torch.cat([td[g, key] for g in groups], -2), out / FILES["weights"], names
+        )
+    }
+    files["trajectories"] = None
+    state = td.get("state", None)
+    if isinstance(state, TensorDictBase) and "pos" in state.keys():
+        pos = torch.cat([state["pos"], td["next", "state", "pos"][-1:]])  # [T + 1, (teams,) n, d]
+        teams = (
+            torch.arange(pos.shape[1]).repeat_interleave(pos.shape[2]) if pos.ndim == 4 else None
+        )
+        files["trajectories"] = plot_trajectories(
+            pos.reshape(pos.shape[0], -1, pos.shape[-1]),
+            out / FILES["trajectories"],
+            _plot_regions(base, state[0]),
+            groups=teams,
+            title=f"{cfg.algo.name} on {cfg.env.name}: one episode (seed {seed})",
+        )
+    else:
+        episode["trajectories"] = "skipped: the env has no state with agent positions"
+    env.close()
+    return episode, files

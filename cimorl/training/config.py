@@ -1,0 +1,93 @@
+"""Config schemas of training and evaluation, as dataclasses (Hydra stores them; this module does not).
+
+Every field that has a default in ``cimorl/conf`` is ``MISSING`` here, so each default is written
+exactly once, in YAML (BenchMARL's rule); the schemas give types and reject unknown keys. Each
+algorithm has its own schema next to its code (``cimorl/algorithms/``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+from cimorl.algorithms.config import ModelConfig
+
+__all__ = [
+    "EnvConfig",
+    "EvalConfig",
+    "ExperimentConfig",
+    "LoggerConfig",
+    "ModelConfig",
+    "TrainConfig",
+]
+
+
+@dataclass
+class EnvConfig:
+    """Which environment, how many copies, and its options.
+
+    ``_target_`` names the env class or factory (``package.module:Name``); it is called as
+    ``target(num_envs=..., device=..., seed=..., max_steps=..., **options)``.
+    """
+
+    name: str = MISSING  # a label: run directories, plots, summaries
+    _target_: str = MISSING
+    num_envs: int = MISSING  # parallel envs of the training collector
+    max_steps: int = MISSING  # episode length (the paper: 250)
+    options: dict[str, Any] = field(default_factory=dict)  # the target's own options
+
+
+@dataclass
+class LoggerConfig:
+    """TorchRL logger backend."""
+
+    backend: str = MISSING  # csv | wandb
+    project: str = MISSING
+    mode: str = MISSING  # wandb: offline | online (online only when logged in)
+
+
+@dataclass
+class ExperimentConfig:
+    """Budgets, evaluation, checkpoints, device and collection."""
+
+    total_frames: int = MISSING
+    eval_every: int = MISSING  # in collector iterations; 0 = only at start and end
+    eval_weights: int = MISSING  # evaluation rollouts: the first points of w*
+    eval_episodes: int = MISSING  # initial states per weight (every weight starts from the same)
+    ref_point: list[float] | None = None  # hypervolume reference; None: the scenario's worst
+    eval_seed: int = MISSING
+    kmeans_clusters: int = MISSING  # pruning of the critic's front
+    checkpoint_every: int = MISSING  # in collector iterations
+    resume: str | None = None  # path of a checkpoint to resume from
+    device: str = MISSING
+    collector: str = MISSING  # sync | multi | distributed
+    collector_workers: int = MISSING
+    progress: bool = MISSING
+    stop_after: int | None = None  # stop after this many iterations (tests of resume)
+
+
+@dataclass
+class TrainConfig:
+    """``cimorl-train``'s whole config; ``algo`` is one of the registered algorithms' schemas."""
+
+    env: EnvConfig = MISSING
+    algo: Any = MISSING
+    model: ModelConfig = MISSING
+    logger: LoggerConfig = MISSING
+    experiment: ExperimentConfig = MISSING
+    seed: int = MISSING
+
+
+@dataclass
+class EvalConfig:
+    """Options of ``cimorl-eval``; their defaults live in ``cimorl/conf/eval.yaml``."""
+
+    checkpoint: str = MISSING  # a checkpoint.pt written by cimorl-train
+    out: str = MISSING  # output dir (also Hydra's run dir)
+    eval_weights: int | None = MISSING  # the first N of w*; null: the run's experiment.eval_weights
+    seed: int | None = MISSING  # env seed; null: the run's experiment.eval_seed
+    device: str | None = MISSING  # null: the run's experiment.device
+    normalise: bool = MISSING  # metrics on fronts min-max normalised over their own points
+    ref_point: list[float] | None = MISSING  # [K]; null: derived (see evaluate_checkpoint)

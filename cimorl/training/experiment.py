@@ -1,0 +1,303 @@
+"""One training run wired from a config: each part built by its own factory, then the loop.
+
+:class:`Experiment` composes; it does no learning itself. The env comes from
+:func:`~cimorl.training.envs.make_env_factory`, the algorithm from the registry, evaluation from
+:class:`~cimorl.training.evaluator.Evaluator`, the loop from :class:`~cimorl.training.Trainer`
+with its hooks, logging from :mod:`cimorl.training.logging` and files from
+:mod:`cimorl.training.report`. A training run owns the process's global RNGs: it seeds them
+(network initialisation and the collectors' sampling draw from them) and saves them with every
+checkpoint, so that a resumed run continues exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import Compose, TransformedEnv
+
+from cimorl.algorithms import get_algorithm, to_config
+from cimorl.envs import ScenarioEnv
+from cimorl.errors import ConfigError
+from cimorl.training.checkpoint import load_checkpoint, save_checkpoint
+from cimorl.training.collectors import EnvMaker, make_collector
+from cimorl.training.envs import make_env_factory
+from cimorl.training.evaluator import Evaluator, worst_return
+from cimorl.training.hooks import (
+    CheckpointEvery,
+    EvaluateEvery,
+    LogTraining,
+    ProgressBar,
+    StopAfter,
+    log_evaluation,
+)
+from cimorl.training.logging import close_logger, log_images, make_logger
+from cimorl.training.report import (
+    SUMMARY_METRICS,
+    objective_names,
+    plot_run,
+    write_csv,
+    write_metrics,
+)
+from cimorl.training.seeding import rng_state, seed_everything, set_rng_state
+from cimorl.training.trainer import LoopState, Trainer, training_returns
+
+__all__ = ["RESUME_SECTIONS", "Experiment", "train"]
+
+log = logging.getLogger("cimorl.training")
+
+#: config sections that must match for a checkpoint to be resumed
+RESUME_SECTIONS = ("env", "algo", "model")
+
+
+class Experiment:
+    """One training run of ``cfg`` (the composed ``cimorl-train`` config) writing into ``out_dir``.
+
+    Attributes:
+        cfg: the config.
+        make_env: ``(num_envs, seed) -> env`` of the config's env.
+        base_env: the training env (untransformed), ``env`` with the algorithm's transforms.
+        algorithm: the registered algorithm, built for ``base_env``.
+        evaluator: evaluations during training and at the end.
+        state: the loop's counters, history and evaluations.
+        logger: the TorchRL logger.
+    """
+
+    def __init__(self, cfg: DictConfig, out_dir: Path | str = ".") -> None:
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        x, e = cfg.experiment, cfg.env
+        entry = get_algorithm(cfg.algo.algorithm)
+        algo_cfg = to_config(entry.config_cls, cfg.algo)
+        entry.cls.check_budget(
+            algo_cfg, num_envs=e.num_envs, max_steps=e.max_steps, total_frames=x.total_frames
+        )
+        self.total_iterations = x.total_frames // algo_cfg.frames_per_batch
+        self.workers = max(2, x.collector_workers) if self._multi_process else 1
+        if e.num_envs % self.workers:
+            raise ConfigError(
+                f"env.num_envs ({e.num_envs}) must be a multiple of "
+                f"experiment.collector_workers ({self.workers}): each worker runs an equal share"
+            )
+        if not 1 <= x.eval_weights <= algo_cfg.num_eval_weights:
+            raise ConfigError(
+                f"experiment.eval_weights ({x.eval_weights}) must lie in 1..algo.num_eval_weights "
+                f"({algo_cfg.num_eval_weights}): the evaluation weights are the first points of w*"
+            )
+        self.resume_state = self._load_resume(x.resume) if x.resume else None
+        seed_everything(cfg.seed)
+        self.make_env = make_env_factory(e, x.device)
+        self.base_env = self.make_env(e.num_envs, cfg.seed)
+        self.algorithm = entry.cls(
+            algo_cfg,
+            self.base_env,
+            cfg.model,
+            seed=cfg.seed,
+            total_iterations=self.total_iterations,
+            device=x.device,
+        )
+        self.env = TransformedEnv(self.base_env, Compose(*self.algorithm.transforms))
+        self.names = objective_names(self.base_env, self.algorithm.num_objectives)
+        self.evaluator = Evaluator(
+            self.make_env,
+            self.algorithm.archive.weights[: x.eval_weights].clone(),  # [W, K] of w*
+            max_steps=e.max_steps,
+            seed=x.eval_seed,
+            episodes=x.eval_episodes,
+            kmeans_clusters=x.kmeans_clusters,
+            rho=algo_cfg.rho,
+            ref_point=x.ref_point,
+            worst=worst_return(self.base_env, e.max_steps),
+            cluster_seed=cfg.seed,
+        )
+        self.state = LoopState()
+        self.logger = make_logger(
+            cfg.logger.backend,
+            f"{cfg.algo.name}_{e.name}_seed{cfg.seed}",
+            self.out,
+            project=cfg.logger.project,
+            mode=cfg.logger.mode,
+            config=OmegaConf.to_container(cfg, resolve=True),
+        )
+        if self.resume_state is not None:
+            self._restore(self.resume_state)
+
+    # ------------------------------------------------------------------ checkpoints
+    @property
+    def _multi_process(self) -> bool:
+        x = self.cfg.experiment
+        return x.collector in ("multi", "distributed") or x.collector_workers > 1
+
+    def _load_resume(self, path: str) -> dict[str, Any]:
+        state = load_checkpoint(path)
+        saved = state["config"]
+        now = OmegaConf.to_container(self.cfg, resolve=True)
+        diff = [s for s in RESUME_SECTIONS if saved.get(s) != now.get(s)]
+        if diff:
+            raise ConfigError(
+                f"checkpoint {str(path)!r} was written with a different config in {diff}: "
+                "resume with the same env, algo and model settings as the run that wrote it "
+                "(only experiment.* and logger.* may change)"
+            )
+        return state
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.algorithm.load_state_dict(state["algorithm"])
+        run = state["run"]
+        self.state = LoopState.from_state_dict(run)
+        if run.get("ref_point") is not None:
+            self.evaluator.ref_point = np.asarray(run["ref_point"], dtype=np.float64)
+
+    def generators(self) -> dict[str, torch.Generator]:
+        """The env's and the algorithm's own generators (saved for an exact resume)."""
+        gens = {}
+        if isinstance(self.base_env, ScenarioEnv):  # wrapped PettingZoo envs seed themselves
+            gens["env"] = self.base_env.generator
+        gens.update(self.algorithm.generators())
+        return gens
+
+    def save_checkpoint(self, path: Path | None = None) -> Path:
+        """Everything needed to resume exactly (written to a temporary file, then renamed)."""
+        ref = self.evaluator.ref_point
+        run = {**self.state.state_dict(), "ref_point": None if ref is None else ref.tolist()}
+        return save_checkpoint(
+            path or self.out / "checkpoint.pt",
+            {
+                "config": OmegaConf.to_container(self.cfg, resolve=True),
+                "algorithm": self.algorithm.state_dict(),
+                "run": run,
+                "rng": rng_state(),
+                "generators": {k: g.get_state() for k, g in self.generators().items()},
+            },
+        )
+
+    # ------------------------------------------------------------------ running
+    def evaluate(self) -> dict[str, Any]:
+        """One evaluation of the algorithm now (rollouts at the evaluation weights, critic front)."""
+        return self.evaluator.evaluate(
+            self.algorithm, iteration=self.state.iteration, frames=self.state.frames
+        )
+
+    def _evaluated(self, evaluation: dict[str, Any]) -> None:
+        log_evaluation(self.logger, evaluation, self.names)
+
+    def collector(self, total_frames: int):
+        """The configured collector of the algorithm's policy for ``total_frames`` frames."""
+        x, a = self.cfg.experiment, self.algorithm
+        worker_env = None
+        if self._multi_process:
+            worker_env = EnvMaker(
+                self.make_env, self.cfg.env.num_envs // self.workers, a.transforms
+            )
+        return make_collector(
+            x.collector,
+            self.env,
+            a.policy,
+            frames_per_batch=a.config.frames_per_batch,
+            total_frames=total_frames,
+            device=torch.device(x.device),
+            workers=self.workers,
+            worker_env=worker_env,
+            **a.collector_kwargs(),
+        )
+
+    def run(self) -> dict[str, Any]:
+        """Train (or resume) to the budget; the summary (``{"stopped_at": n}`` after ``stop_after``)."""
+        x = self.cfg.experiment
+        if not self.state.evaluations:
+            self.state.evaluations.append(self.evaluate())
+            self._evaluated(self.state.evaluations[-1])
+        remaining = (
+            self.total_iterations - self.state.iteration
+        ) * self.algorithm.config.frames_per_batch
+        if remaining <= 0:
+            return self.finish()
+        collector = self.collector(remaining)
+        if self.resume_state is not None:
+            set_rng_state(self.resume_state["rng"])
+            for k, g in self.generators().items():
+                if k in self.resume_state["generators"]:
+                    g.set_state(self.resume_state["generators"][k])
+        trainer = Trainer(self.algorithm, collector, self.state)
+        groups, max_steps = list(self.algorithm.modules), self.cfg.env.max_steps
+        trainer.register_op(
+            "update",
+            lambda row, batch, state: row.update(
+                {**training_returns(batch, groups, max_steps), "frames": state.frames}
+            ),
+        )
+        progress = ProgressBar(
+            self.total_iterations, enabled=x.progress, start=self.state.iteration
+        )
+        stop = StopAfter(x.stop_after, self.save_checkpoint)
+        for op in (
+            LogTraining(self.logger),
+            EvaluateEvery(
+                self.evaluator, self.algorithm, x.eval_every, self.total_iterations, self._evaluated
+            ),
+            progress,
+            CheckpointEvery(self.save_checkpoint, x.checkpoint_every),
+            stop,
+        ):
+            trainer.register_op("iteration", op)
+        try:
+            trainer.train()
+        except KeyboardInterrupt:
+            log.warning(
+                "interrupted at iteration %d: the last checkpoint is kept", self.state.iteration
+            )
+            raise
+        finally:
+            progress.close()
+        if stop.iterations is not None and self.state.iteration >= stop.iterations:
+            return {"stopped_at": self.state.iteration}
+        return self.finish()
+
+    def finish(self) -> dict[str, Any]:
+        """Final evaluation, metrics files, plots, checkpoint; returns the summary."""
+        state = self.state
+        if state.evaluations[-1]["iteration"] != state.iteration:
+            state.evaluations.append(self.evaluate())
+            self._evaluated(state.evaluations[-1])
+        first, last = state.evaluations[0], state.evaluations[-1]
+        initial = self.evaluator.metrics(np.asarray(first["returns"]))
+        final = self.evaluator.metrics(np.asarray(last["returns"]))
+        cfg = self.cfg
+        summary = {
+            "algo": cfg.algo.name,
+            "env": cfg.env.name,
+            "seed": cfg.seed,
+            "frames": state.frames,
+            "iterations": state.iteration,
+            "initial": {k: initial[k] for k in SUMMARY_METRICS},
+            "final": {k: final[k] for k in SUMMARY_METRICS},
+            "ref_point": self.evaluator.ref_point.tolist(),
+        }
+        config = OmegaConf.to_container(cfg, resolve=True)
+        write_metrics(
+            self.out, summary=summary, initial=initial, final=final, state=state, config=config
+        )
+        write_csv(self.out / "metrics.csv", state.history)
+        files = plot_run(self.out, state, self.names, f"{cfg.algo.name} on {cfg.env.name}")
+        log_images(self.logger, {f"plots/{k}": p for k, p in files.items()}, state.frames)
+        self.save_checkpoint()
+        close_logger(self.logger)
+        log.info(
+            "done: %d frames; expected utility %.4g -> %.4g, hypervolume %.4g -> %.4g",
+            state.frames,
+            summary["initial"]["expected_utility"],
+            summary["final"]["expected_utility"],
+            summary["initial"]["hypervolume"],
+            summary["final"]["hypervolume"],
+        )
+        return summary
+
+
+def train(cfg: DictConfig, out_dir: Path | str = ".") -> dict[str, Any]:
+    """Run (or resume) one training run; return its summary."""
+    return Experiment(cfg, out_dir).run()

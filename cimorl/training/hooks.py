@@ -1,0 +1,137 @@
+"""The hooks a training run registers on its :class:`~cimorl.training.Trainer`."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from torchrl.record.loggers import Logger
+
+from cimorl.algorithms import Algorithm
+from cimorl.training.evaluator import Evaluator
+from cimorl.training.logging import log_table
+from cimorl.training.trainer import STOP, LoopState
+
+__all__ = [
+    "EVAL_SCALARS",
+    "CheckpointEvery",
+    "EvaluateEvery",
+    "LogTraining",
+    "ProgressBar",
+    "StopAfter",
+    "log_evaluation",
+]
+
+log = logging.getLogger("cimorl.training")
+
+#: the metrics of an evaluation logged as scalars under ``eval/``
+EVAL_SCALARS = (
+    "hypervolume",
+    "expected_utility",
+    "sparsity",
+    "spacing",
+    "diversity",
+    "cardinality",
+)
+
+
+def log_evaluation(logger: Logger, evaluation: dict[str, Any], names: list[str]) -> None:
+    """An evaluation's metrics as ``eval/<name>`` scalars and its front as a table (wandb)."""
+    metrics = evaluation["metrics"]
+    for name in EVAL_SCALARS:
+        if name in metrics:
+            logger.log_scalar(f"eval/{name}", float(metrics[name]), step=evaluation["frames"])
+    log_table(logger, "eval/front", names, metrics.get("front", []), evaluation["frames"])
+
+
+class LogTraining:
+    """Logs the last row of diagnostics under ``train/`` at every iteration."""
+
+    def __init__(self, logger: Logger) -> None:
+        self.logger = logger
+
+    def __call__(self, state: LoopState) -> None:
+        for name, value in state.history[-1].items():
+            self.logger.log_scalar(f"train/{name}", value, step=state.frames)
+
+
+class EvaluateEvery:
+    """Evaluates every ``every`` iterations (not at the last: the run's end evaluates)."""
+
+    def __init__(
+        self,
+        evaluator: Evaluator,
+        algorithm: Algorithm,
+        every: int,
+        total_iterations: int,
+        on_result: Callable[[dict[str, Any]], None],
+    ) -> None:
+        self.evaluator, self.algorithm = evaluator, algorithm
+        self.every, self.total = every, total_iterations
+        self.on_result = on_result
+
+    def __call__(self, state: LoopState) -> None:
+        if self.every and state.iteration % self.every == 0 and state.iteration < self.total:
+            result = self.evaluator.evaluate(
+                self.algorithm, iteration=state.iteration, frames=state.frames
+            )
+            state.evaluations.append(result)
+            self.on_result(result)
+
+
+class CheckpointEvery:
+    """Calls ``save()`` every ``every`` iterations (0: never)."""
+
+    def __init__(self, save: Callable[[], Any], every: int) -> None:
+        self.save, self.every = save, every
+
+    def __call__(self, state: LoopState) -> None:
+        if self.every and state.iteration % self.every == 0:
+            self.save()
+
+
+class StopAfter:
+    """Saves and stops the run after ``iterations`` iterations (``None``: never)."""
+
+    def __init__(self, iterations: int | None, save: Callable[[], Any]) -> None:
+        self.iterations, self.save = iterations, save
+
+    def __call__(self, state: LoopState) -> str | None:
+        if self.iterations is not None and state.iteration >= self.iterations:
+            self.save()
+            return STOP
+        return None
+
+
+class ProgressBar:
+    """A tqdm bar with the live utility and hypervolume (a log line per iteration without tqdm)."""
+
+    def __init__(self, total: int, enabled: bool, start: int = 0) -> None:
+        self.bar = None
+        if enabled:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, initial=start, desc="cimorl-train", file=sys.stderr)
+            except ImportError:  # pragma: no cover
+                self.bar = None
+
+    def __call__(self, state: LoopState) -> None:
+        metrics = state.evaluations[-1]["metrics"] if state.evaluations else {}
+        text = {
+            "frames": int(state.frames),
+            "EU": f"{metrics.get('expected_utility', float('nan')):.3g}",
+            "HV": f"{metrics.get('hypervolume', float('nan')):.3g}",
+        }
+        if self.bar is not None:
+            self.bar.set_postfix(text, refresh=False)
+            self.bar.update(state.iteration - self.bar.n)
+        else:
+            log.info("iteration %d %s", state.iteration, text)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

@@ -1,0 +1,98 @@
+"""A finished run's files: ``metrics.json``, ``metrics.csv``, ``front.png``, ``learning_curves.png``."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cimorl._utils import scenario_of
+from cimorl.metrics import front_from_returns
+from cimorl.training.trainer import LoopState
+
+__all__ = ["objective_names", "plot_run", "to_jsonable", "write_csv", "write_metrics"]
+
+#: the headline metrics of the summary
+SUMMARY_METRICS = ("hypervolume", "expected_utility")
+
+
+def objective_names(env: Any, k: int) -> list[str]:
+    """The scenario's objective names (``Scenario.objective_names``), else ``objective i``."""
+    names = getattr(scenario_of(env), "objective_names", None)
+    if names is not None and len(names) == k:
+        return list(names)
+    return [f"objective {i + 1}" for i in range(k)]
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Numpy / torch values inside dicts and lists as plain JSON types."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, (np.ndarray, torch.Tensor)):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
+
+
+def write_csv(path: Path, rows: list[dict[str, float]]) -> None:
+    """One row per iteration, every key a column (sorted)."""
+    if not rows:
+        path.write_text("")
+        return
+    keys = sorted({k for r in rows for k in r})
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_metrics(
+    out: Path,
+    *,
+    summary: dict[str, Any],
+    initial: dict[str, Any],
+    final: dict[str, Any],
+    state: LoopState,
+    config: dict[str, Any],
+) -> Path:
+    """``metrics.json``: the summary, initial and final metrics, every evaluation, the config."""
+    payload = {
+        "summary": summary,
+        "initial_metrics": initial,
+        "final_metrics": final,
+        "evaluations": state.evaluations,
+        "config": config,
+    }
+    path = out / "metrics.json"
+    path.write_text(json.dumps(to_jsonable(payload), indent=2))
+    return path
+
+
+def plot_run(out: Path, state: LoopState, names: list[str], title: str) -> dict[str, Path]:
+    """``front.png`` (initial and final rollouts, final critic front) and ``learning_curves.png``."""
+    from cimorl.plots import plot_front, plot_learning_curves
+
+    first, last = state.evaluations[0], state.evaluations[-1]
+    fronts = {
+        "initial (rollouts)": front_from_returns(np.asarray(first["returns"])),
+        "final (rollouts)": front_from_returns(np.asarray(last["returns"])),
+    }
+    if "critic_front" in last:
+        fronts["final (critic, k-means)"] = np.asarray(last["critic_front"])
+    files = {"front": plot_front(fronts, out / "front.png", objective_names=names, title=title)}
+    if state.history:
+        steps = [r["frames"] for r in state.history]
+        keys = [k for k in state.history[0] if k.startswith(("loss_", "return_obj"))]
+        files["learning_curves"] = plot_learning_curves(
+            {k: [r[k] for r in state.history] for k in keys},
+            steps,
+            out / "learning_curves.png",
+        )
+    return files

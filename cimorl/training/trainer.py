@@ -1,0 +1,127 @@
+"""The training loop: collect a batch, hand it to the algorithm, run the registered hooks.
+
+The loop is the same for on- and off-policy algorithms (an off-policy algorithm's ``update``
+extends its replay buffer and samples its own minibatches). What happens around an update is a
+hook registered on a stage, the way TorchRL's ``Trainer.register_op`` works:
+
+* ``"batch"``: ``op(batch, state)`` before the update (may return a replacement batch);
+* ``"update"``: ``op(row, batch, state)`` after the update, where ``row`` is the iteration's
+  diagnostics (the op may add entries to it);
+* ``"iteration"``: ``op(state)`` once the iteration is complete (evaluation, logging,
+  checkpoints, progress); returning :data:`STOP` ends the run early.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from tensordict import TensorDictBase
+
+from cimorl.algorithms import Algorithm
+
+__all__ = ["STAGES", "STOP", "LoopState", "Trainer"]
+
+STAGES = ("batch", "update", "iteration")
+#: returned by an ``"iteration"`` hook to end the run after this iteration
+STOP = "stop"
+
+
+@dataclass
+class LoopState:
+    """What the loop has done: counters, one row of diagnostics per iteration, evaluations.
+
+    ``elapsed_s`` is the wall time of the iterations before this process (a resumed run continues
+    its clock).
+    """
+
+    iteration: int = 0
+    frames: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+    evaluations: list[dict[str, Any]] = field(default_factory=list)
+    elapsed_s: float = 0.0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "iteration": self.iteration,
+            "frames": self.frames,
+            "history": self.history,
+            "evaluations": self.evaluations,
+            "elapsed_s": self.elapsed_s,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> LoopState:
+        return cls(**{k: state[k] for k in cls.__dataclass_fields__ if k in state})
+
+
+class Trainer:
+    """Drives ``collector`` -> :meth:`Algorithm.update` -> hooks until the collector is exhausted.
+
+    Args:
+        algorithm: what learns.
+        collector: any TorchRL collector (iterable of batches, ``update_policy_weights_``,
+            ``shutdown``).
+        state: where the counters and the history live (a resumed run passes its own).
+
+    Examples:
+        >>> trainer = Trainer(algorithm, collector)  # doctest: +SKIP
+        >>> trainer.register_op("iteration", lambda state: STOP if state.iteration == 3 else None)
+        ... # doctest: +SKIP
+        >>> trainer.train().iteration  # doctest: +SKIP
+        3
+    """
+
+    def __init__(self, algorithm: Algorithm, collector: Any, state: LoopState | None = None):
+        self.algorithm = algorithm
+        self.collector = collector
+        self.state = state or LoopState()
+        self._ops: dict[str, list[Callable[..., Any]]] = {s: [] for s in STAGES}
+
+    def register_op(self, stage: str, op: Callable[..., Any]) -> None:
+        """Run ``op`` at ``stage`` of every iteration (stages: :data:`STAGES`), in order of registration."""
+        if stage not in self._ops:
+            raise ValueError(f"unknown stage {stage!r}; stages are {list(STAGES)}")
+        self._ops[stage].append(op)
+
+    def train(self) -> LoopState:
+        """Run until the collector's frames are spent or a hook returns :data:`STOP`."""
+        state = self.state
+        start = time.perf_counter() - state.elapsed_s
+        try:
+            for batch in self.collector:
+                state.iteration += 1
+                state.frames += batch.numel()
+                for op in self._ops["batch"]:
+                    batch = op(batch, state) or batch
+                row = self.algorithm.update(batch)
+                self.collector.update_policy_weights_()  # workers of multi-process collectors
+                for op in self._ops["update"]:
+                    op(row, batch, state)
+                state.elapsed_s = time.perf_counter() - start
+                row["time_s"] = state.elapsed_s
+                state.history.append(row)
+                stop = False
+                for op in self._ops["iteration"]:
+                    stop = (op(state) == STOP) or stop
+                if stop:
+                    break
+        finally:
+            self.collector.shutdown()
+        return state
+
+
+def training_returns(batch: TensorDictBase, groups: list[str], max_steps: int) -> dict[str, float]:
+    """Per objective, the mean over envs of the team-mean episode return of a whole-episode batch.
+
+    Returns ``{"return_obj<i>": value}``, the undiscounted return scaled to ``max_steps`` steps.
+    """
+    import torch
+
+    rewards = torch.cat([batch["next", g, "reward"] for g in groups], -2)  # [*E, T, N, K]
+    steps = batch.shape[-1]  # time is the last batch dim (collectors stack envs before it)
+    per_env = rewards.mean(-2).reshape(-1, steps, rewards.shape[-1]).sum(1)  # [envs, K]
+    per_step = per_env.mean(0) / steps * max_steps
+    return {f"return_obj{i}": v for i, v in enumerate(per_step.tolist())}

@@ -1,0 +1,31 @@
+"""Helpers shared by the tests: the tiny ``cimorl-train`` config, composed in-process."""
+
+from __future__ import annotations
+
+from hydra import compose, initialize_config_module
+
+from cimorl.apps.config import register_configs
+
+register_configs()
+#: the smallest config that runs every part: 2 envs x 10 steps, one batch per iteration
+TINY = [
+    "env.num_envs=2",
+    "env.max_steps=10",
+    "algo.frames_per_batch=20",
+    "algo.minibatch_size=10",
+    "algo.epochs=1",
+    "algo.num_eval_weights=16",
+    "experiment.total_frames=40",
+    "experiment.eval_weights=4",
+    "experiment.kmeans_clusters=4",
+    "experiment.progress=false",
+    "experiment.checkpoint_every=1",
+]
+#: attacker-defender at its smallest: 2 teams of 2
+SMALL_TEAMS = ["env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"]
+
+
+def make_cfg(*overrides: str, config_name: str = "config"):
+    """The ``cimorl-train`` config composed through Hydra's compose API, TINY first."""
+    with initialize_config_module("cimorl.conf", version_base="1.3"):
+        return compose(config_name, overrides=[*TINY, *overrides])

@@ -1,0 +1,139 @@
+"""The PPO family (CIMORL, its ablations, MOMAPPO) as algorithm objects: build, update, state."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _common import SMALL_TEAMS, make_cfg
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, TransformedEnv
+
+from cimorl.algorithms import (
+    CIMORL,
+    MOMAPPO,
+    CIMORLConfig,
+    build_algorithm,
+    get_algorithm,
+    registered,
+    to_config,
+)
+from cimorl.envs import EpisodeWeights
+from cimorl.errors import ConfigError
+from cimorl.training import make_env_factory
+
+
+def build(*overrides: str, seed: int = 0, iterations: int = 3):
+    cfg = make_cfg(*overrides)
+    torch.manual_seed(seed)
+    env = make_env_factory(cfg.env)(cfg.env.num_envs, seed)
+    algo = build_algorithm(cfg.algo, env, cfg.model, seed=seed, total_iterations=iterations)
+    return cfg, env, algo
+
+
+def collect(env, algo, frames: int = 20):
+    env = TransformedEnv(env, Compose(*[t.clone() for t in algo.transforms]))
+    collector = Collector(
+        env,
+        algo.policy,
+        frames_per_batch=frames,
+        total_frames=frames,
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=False,
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    return batch
+
+
+def test_registry_lists_the_algorithms_and_refuses_unknown_names():
+    assert {"cimorl", "momappo"} <= set(registered())
+    assert get_algorithm("cimorl").cls is CIMORL and get_algorithm("momappo").cls is MOMAPPO
+    with pytest.raises(ConfigError, match=r"unknown algo.algorithm='ppo'.*'cimorl'"):
+        get_algorithm("ppo")
+
+
+def test_to_config_names_a_missing_or_unknown_field():
+    algo = make_cfg().algo
+    assert isinstance(to_config(CIMORLConfig, algo), CIMORLConfig)
+    data = dict(algo)
+    del data["clip_epsilon"]
+    with pytest.raises(ConfigError, match="clip_epsilon"):
+        to_config(CIMORLConfig, data)
+    with pytest.raises(ConfigError, match="learning_rate"):
+        to_config(CIMORLConfig, {**algo, "learning_rate": 0.1})
+
+
+@pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "momappo"])
+def test_update_learns_from_a_batch_and_advances_the_schedules(algo):
+    _, env, a = build(f"algo={algo}")
+    nets = a.modules["agents"].networks
+    learning = [nets.head, nets.value_head, nets.encoder]  # every part that must move
+    if algo == "cimorl":
+        learning.append(nets.weights)  # no_sync only uses its concentration scale
+
+    def moving(m):  # without a weight predictor nobody reads the encoder's scores (Ξ)
+        return [p for n, p in m.named_parameters() if algo != "momappo" or "score" not in n]
+
+    before = [p.detach().clone() for m in learning for p in moving(m)]
+    row = a.update(collect(env, a))
+    assert a.iteration == 1
+    for key in ("loss_policy", "loss_critic", "loss_entropy", "grad_norm", "lr", "archive_size"):
+        assert key in row, key
+    assert ("loss_weights" in row) == algo.startswith("cimorl")
+    assert row["lr"] < a.config.lr  # the linear decay stepped
+    assert row["archive_size"] > 0
+    after = [p for m in learning for p in moving(m)]
+    assert all(not torch.equal(b, p) for b, p in zip(before, after, strict=True))
+
+
+def test_momappo_acts_from_given_weights_and_builds_no_weight_predictor():
+    _, env, a = build("algo=momappo")
+    assert all(m.weights is None and m.sampler is None for m in a.modules.values())
+    assert any(isinstance(t, EpisodeWeights) for t in a.transforms)
+    with pytest.raises(ValueError, match="no weight predictor"):
+        _ = a.modules["agents"].policy
+    batch = collect(env, a)
+    w = batch["agents", "weights"]  # one weight of the fixed set per env and episode
+    assert torch.equal(w, w[:, :1, :1].expand_as(w))
+    assert any(torch.allclose(w[0, 0, 0], s) for s in a.weight_set)
+
+
+def test_shared_networks_and_the_archive_are_saved_once_and_restore_exactly():
+    _, env, a = build("algo=cimorl", *SMALL_TEAMS)
+    assert list(a.modules) == ["team_0", "team_1"]
+    assert a.modules["team_0"].networks is a.modules["team_1"].networks
+    a.update(collect(env, a))
+    state = a.state_dict()
+    assert list(state["networks"]) == ["team_0"]  # one set for both teams
+    assert not any("archive" in k for g in state["loss_buffers"].values() for k in g)
+    _, _, b = build("algo=cimorl", *SMALL_TEAMS, seed=1)
+    b.load_state_dict(state)
+    assert b.iteration == a.iteration and torch.equal(b.archive.front, a.archive.front)
+    for p, q in zip(a.params, b.params, strict=True):
+        assert torch.equal(p, q)
+    td = env.reset()
+    weights = a.archive.weights[:2]
+    torch.testing.assert_close(a.critic_values(td, weights), b.critic_values(td, weights))
+
+
+def test_a_checkpoint_of_another_scenario_is_refused():
+    _, _, a = build("algo=cimorl", *SMALL_TEAMS)
+    _, _, b = build("algo=cimorl")
+    with pytest.raises(ConfigError, match=r"groups \['team_0'\].*\['agents'\]"):
+        b.load_state_dict(a.state_dict())
+
+
+def test_an_algorithm_configured_for_an_expert_refuses_batches_without_one():
+    _, env, a = build("algo=cimorl", "algo.use_expert=true")
+    with pytest.raises(ValueError, match="expert_loc"):
+        a.update(collect(env, a))
+
+
+def test_budgets_that_do_not_fit_whole_episodes_are_refused():
+    cfg = make_cfg("algo.frames_per_batch=30")
+    entry = get_algorithm("cimorl")
+    config = to_config(entry.config_cls, cfg.algo)
+    with pytest.raises(ConfigError, match=r"multiple of env.num_envs x env.max_steps"):
+        entry.cls.check_budget(config, num_envs=2, max_steps=10, total_frames=60)
+    with pytest.raises(ConfigError, match=r"env\.num_envs must be >= 1"):
+        entry.cls.check_budget(config, num_envs=0, max_steps=10, total_frames=60)

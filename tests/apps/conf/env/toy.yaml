@@ -1,0 +1,10 @@
+# The toy scenario of tests/apps/toy_scenario.py (found through hydra.searchpath).
+defaults:
+  - env_schema
+  - _self_
+name: toy
+_target_: toy_scenario:BeaconEnv
+num_envs: 2
+max_steps: 10
+options:
+  n_agents: 3
