@@ -17,6 +17,7 @@ from tensordict.utils import NestedKey
 __all__ = [
     "as_tuple",
     "check_shape",
+    "derived_seed",
     "group_key",
     "locate",
     "require",
@@ -115,3 +116,17 @@ def scenario_of(env: Any) -> Any:
             return own["scenario"]
         env = own.get("_modules", {}).get("base_env")  # TransformedEnv (an nn.Module child)
     return None
+
+
+def derived_seed(seed: int, stream: int) -> int:
+    """A seed for random stream ``stream`` of a run seeded ``seed``, independent of the others.
+
+    Different streams of one seed (training weights, episode draws) and equal streams of different
+    seeds never share draws the way ``seed + i`` schemes do (numpy's ``SeedSequence``).
+
+    Examples:
+        >>> derived_seed(0, 1) != derived_seed(0, 2) != derived_seed(1, 1)
+        True
+    """
+    state = np.random.SeedSequence([int(seed), int(stream)]).generate_state(1, np.uint64)[0]
+    return int(state >> np.uint64(1))  # fits torch.Generator.manual_seed

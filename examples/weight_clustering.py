@@ -32,10 +32,10 @@ LINK_TOL = 0.05  # two agents are in the same cluster if their final x2 differ b
 
 
 def periodic_embedding(
-    t: float, phase: torch.Tensor, n_objectives: int, period: float
+    t: float, phase: torch.Tensor, num_objectives: int, period: float
 ) -> torch.Tensor:
     """Min-max normalised periodic preference embedding ``[N, K]`` at env step ``t``."""
-    theta = torch.arange(n_objectives, dtype=phase.dtype) * 2 * math.pi / n_objectives
+    theta = torch.arange(num_objectives, dtype=phase.dtype) * 2 * math.pi / num_objectives
     raw = 0.5 * (1 + torch.cos(theta - phase[:, None] - 2 * math.pi * t / period))  # [N, K]
     low = raw.min(-1, keepdim=True).values
     high = raw.max(-1, keepdim=True).values
@@ -165,7 +165,7 @@ def plot(
 
 def run(
     n_agents: int = 20,
-    n_objectives: int = 3,
+    num_objectives: int = 3,
     n_groups: int = 3,
     steps: int = 100,
     period: float = 200.0,
@@ -177,7 +177,7 @@ def run(
 
     Args:
         n_agents: number of agents ``N``.
-        n_objectives: number of objectives ``K``.
+        num_objectives: number of objectives ``K``.
         n_groups: number of coalitions.
         steps: number of env steps.
         period: period of the embeddings, in env steps.
@@ -196,7 +196,7 @@ def run(
     phase = 2 * math.pi * coalition.double() / n_groups
     offset = phase_jitter * torch.randn(n_agents, generator=generator, dtype=torch.float64)
     phase = (phase + offset).float()
-    module = OpinionDynamicsWeights(n_objectives, **module_kwargs)
+    module = OpinionDynamicsWeights(num_objectives, **module_kwargs)
     x2, concentration = simulate(module, phase, steps, period, generator)
     labels = find_clusters(x2[-1])
     conv = convergence_steps(x2, labels)
@@ -218,7 +218,7 @@ def run(
 
 def main(
     n_agents: int = 20,
-    n_objectives: int = 3,
+    num_objectives: int = 3,
     n_groups: int = 3,
     steps: int = 100,
     period: float = 200.0,
@@ -236,7 +236,7 @@ def main(
 
     Args:
         n_agents: number of agents ``N``.
-        n_objectives: number of objectives ``K``.
+        num_objectives: number of objectives ``K``.
         n_groups: number of coalitions (agents ``i`` with ``i % n_groups == c`` form coalition c).
         steps: number of env steps.
         period: period of the embeddings, in env steps.
@@ -257,7 +257,7 @@ def main(
     """
     result = run(
         n_agents,
-        n_objectives,
+        num_objectives,
         n_groups,
         steps,
         period,
@@ -303,7 +303,7 @@ if __name__ == "__main__":
     args = parser.parse_args()
     main(
         n_agents=args.agents,
-        n_objectives=args.objectives,
+        num_objectives=args.objectives,
         n_groups=args.groups,
         steps=args.steps,
         period=args.period,

@@ -41,9 +41,10 @@ def _modules() -> list[Path]:
     return sorted(p for p in PACKAGE.rglob("*.py") if "__pycache__" not in p.parts)
 
 
-def _imports(path: Path) -> set[str]:
-    """Dotted names imported anywhere in ``path`` (relative imports resolved)."""
-    tree = ast.parse(path.read_text(), filename=str(path))
+def _imports(path: Path, source: str | None = None) -> set[str]:
+    """Dotted names imported anywhere in ``path`` (or in ``source`` as if it were ``path``)."""
+    text = path.read_text() if source is None else source
+    tree = ast.parse(text, filename=str(path))
     package = ".".join(("cimorl", *path.relative_to(PACKAGE).with_suffix("").parts))
     names: set[str] = set()
     for node in ast.walk(tree):
@@ -82,12 +83,8 @@ def test_module_respects_the_layers(path):
             assert rel.startswith(allowed), f"{rel} imports {package}; only {allowed} may"
 
 
-def test_the_contract_sees_a_violation(tmp_path):
+def test_the_contract_sees_a_violation():
     """The parser finds relative and function-level imports (the check cannot pass vacuously)."""
-    probe = PACKAGE / "envs" / "_layer_probe.py"
-    probe.write_text("def f():\n    from ..objectives import pareto\n    import hydra\n")
-    try:
-        names = _imports(probe)
-    finally:
-        probe.unlink()
+    source = "def f():\n    from ..objectives import pareto\n    import hydra\n"
+    names = _imports(PACKAGE / "envs" / "_probe.py", source)
     assert "cimorl.objectives" in names and "hydra" in names

@@ -32,8 +32,9 @@ def _image_size(path: Path) -> tuple[int, int]:
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
 
 
-def test_doctests():
-    result = doctest.testmod(plots, optionflags=doctest.NORMALIZE_WHITESPACE)
+@pytest.mark.parametrize("module", [plots.curves, plots.episodes, plots.fronts])
+def test_doctests(module):
+    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
 
 

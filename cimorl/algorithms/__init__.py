@@ -20,6 +20,7 @@ from cimorl.algorithms.registry import (
 from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig  # isort: skip
 from cimorl.algorithms.cimorl import CIMORL, CIMORLConfig  # isort: skip
 from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig  # isort: skip
+from cimorl.algorithms.momappo_multi import MOMAPPOMulti  # isort: skip
 
 __all__ = [
     "CIMORL",
@@ -28,6 +29,7 @@ __all__ = [
     "AlgorithmEntry",
     "CIMORLConfig",
     "MOMAPPOConfig",
+    "MOMAPPOMulti",
     "ModelConfig",
     "PPOAlgorithm",
     "PPOConfig",

@@ -10,7 +10,7 @@ extends it with the batch and samples its own minibatches inside ``update`` (see
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import torch
@@ -75,6 +75,11 @@ class Algorithm(abc.ABC):
             if value < 1:
                 raise ConfigError(f"{name} must be >= 1, got {value}")
 
+    @property
+    def frames_per_batch(self) -> int:
+        """Frames the collector gathers per iteration (the config's ``frames_per_batch``)."""
+        return int(self.config.frames_per_batch)
+
     # ------------------------------------------------------------------ acting and values
     @property
     def groups(self) -> dict[str, int]:
@@ -88,6 +93,20 @@ class Algorithm(abc.ABC):
     @abc.abstractmethod
     def eval_policy(self) -> TensorDictModuleBase:
         """A module acting (every group) from weights written into ``(group, "weights")``."""
+
+    def evaluation_rollout(
+        self,
+        rollout: Callable[..., dict[str, torch.Tensor]],
+        weights: torch.Tensor,
+        score: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Per-weight returns at the evaluation weights ``[W, K]``: ``rollout(policy, weights)``.
+
+        ``rollout`` runs fixed-weight rollouts of a policy (the evaluator's); a weight-conditioned
+        algorithm hands it :meth:`eval_policy`, a multi-policy one picks per weight from its set,
+        comparing returns through ``score`` (raw ``[..., K]`` -> the metrics' normalised units).
+        """
+        return rollout(self.eval_policy(), weights)
 
     @abc.abstractmethod
     def critic_values(self, td: TensorDictBase, weights: torch.Tensor) -> torch.Tensor:

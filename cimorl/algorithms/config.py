@@ -7,7 +7,19 @@ from typing import Any
 
 from omegaconf import MISSING
 
-__all__ = ["ModelConfig"]
+__all__ = ["AlgorithmConfig", "ModelConfig"]
+
+
+@dataclass
+class AlgorithmConfig:
+    """What the training app reads of every algorithm's config (each algorithm extends it)."""
+
+    name: str = MISSING  # a label: run directories, plots, summaries
+    algorithm: str = MISSING  # the registered algorithm (or "package.module:Class" of one)
+    gamma: float = MISSING  # the discount (critic values and discounted evaluation returns)
+    frames_per_batch: int = MISSING  # frames collected per iteration
+    num_eval_weights: int = MISSING  # |w*| (the paper: 500)
+    rho: float = MISSING  # augmented Tchebycheff rho of the expected utility
 
 
 @dataclass

@@ -17,6 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.objectives import LossModule
 
+from cimorl._utils import derived_seed
 from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig
 from cimorl.algorithms.registry import register
 from cimorl.envs import EpisodeWeights
@@ -25,6 +26,9 @@ from cimorl.modules import CIMORLModules
 from cimorl.objectives import MOMAPPOLoss, archive_values, uniform_simplex
 
 __all__ = ["MOMAPPO", "MOMAPPOConfig"]
+
+#: random streams of the training seed (cimorl._utils.derived_seed)
+_WEIGHT_SET_STREAM, _EPISODE_STREAM = 1, 2
 
 
 @dataclass
@@ -44,23 +48,39 @@ class MOMAPPO(PPOAlgorithm):
     config: MOMAPPOConfig
     weight_mode = None
 
-    def __init__(self, config: MOMAPPOConfig, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        config: MOMAPPOConfig,
+        *args: Any,
+        weight_set: torch.Tensor | None = None,
+        **kwargs: Any,
+    ) -> None:
+        """``weight_set`` ``[M, K]`` overrides the set drawn from the training seed."""
+        if config.archive_source not in ("value", "value_target"):
+            raise ConfigError(
+                f"algo.archive_source must be 'value' or 'value_target', got {config.archive_source!r}"
+            )
         if config.num_policy_weights < 1:
             raise ConfigError(
                 f"momappo needs algo.num_policy_weights >= 1, got {config.num_policy_weights}"
             )
         super().__init__(config, *args, **kwargs)
-        gen = torch.Generator().manual_seed(self.seed)
-        self.weight_set = uniform_simplex(config.num_policy_weights, self.num_objectives, gen)
+        # the training weights and the episodes' draws: streams of the training seed, apart from
+        # w* (the archive's weights_seed), so that MOMAPPO is never trained on its evaluation set
+        gen = torch.Generator().manual_seed(derived_seed(self.seed, _WEIGHT_SET_STREAM))
+        if weight_set is None:
+            weight_set = uniform_simplex(config.num_policy_weights, self.num_objectives, gen)
+        self.weight_set = weight_set
         self.policy = TensorDictSequential(*[m.acting for m in self.modules.values()])
-        self.transforms = [EpisodeWeights(self.weight_set, seed=self.seed)]
+        episodes = derived_seed(self.seed, _EPISODE_STREAM)
+        self.transforms = [EpisodeWeights(self.weight_set, seed=episodes)]
 
     def make_loss(self, modules: CIMORLModules) -> LossModule:
         return MOMAPPOLoss.from_modules(modules, **self.loss_kwargs())
 
     def prepare(self, batch: TensorDictBase) -> TensorDictBase:
         """Vector GAE, and the batch's values into the archive (the front seen in training)."""
-        source = "value_target" if self.config.archive_source == "value_target" else "value"
+        source = self.config.archive_source
         for loss in self.losses.values():
             loss.compute_advantage(batch)
             key = getattr(loss.tensor_keys, source)

@@ -24,7 +24,7 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 
 from cimorl.algorithms.base import Algorithm
-from cimorl.algorithms.config import ModelConfig
+from cimorl.algorithms.config import AlgorithmConfig, ModelConfig
 from cimorl.algorithms.registry import to_config
 from cimorl.errors import ConfigError
 from cimorl.modules import CIMORLModules, make_modules
@@ -37,14 +37,13 @@ _NETWORK_PARTS = ("encoder", "critic_encoder", "head", "value_head", "weights")
 
 
 @dataclass
-class PPOConfig:
-    """Hyperparameters of the PPO family (the paper's training-parameter table; defaults in YAML)."""
+class PPOConfig(AlgorithmConfig):
+    """Hyperparameters of the PPO family (the paper's training-parameter table; defaults in YAML).
 
-    name: str = MISSING  # a label: run directories, plots, summaries
-    algorithm: str = MISSING  # the registered algorithm (cimorl/algorithms/registry.py)
-    gamma: float = MISSING
+    ``frames_per_batch`` is the rollout buffer (env steps x envs).
+    """
+
     lmbda: float = MISSING  # GAE lambda
-    frames_per_batch: int = MISSING  # rollout buffer (env steps x envs)
     minibatch_size: int = MISSING
     epochs: int = MISSING
     lr: float = MISSING
@@ -58,12 +57,11 @@ class PPOConfig:
     use_expert: bool = MISSING  # the batch must carry expert_loc / expert_scale
     normalize_advantage: bool = MISSING
     loss_critic_type: str = MISSING  # l2 | l1 | smooth_l1
-    # Pareto archive and evaluation weights
-    num_eval_weights: int = MISSING  # |w*| (the paper: 500)
+    # Pareto archive
     archive_capacity: int = MISSING
     archive_source: str = MISSING  # value_target (GAE targets) | value (critic outputs)
     archive_points: int = MISSING  # per-agent value vectors inserted per batch, at most
-    rho: float = MISSING  # augmented Tchebycheff rho of the expected utility
+    deviation: str = MISSING  # range (utopia-nadir) | paper (Eq. (8)'s |v*|)
 
 
 class PPOAlgorithm(Algorithm):
@@ -75,8 +73,11 @@ class PPOAlgorithm(Algorithm):
         model: a :class:`~cimorl.algorithms.config.ModelConfig` (or mapping).
 
     Keyword Args:
-        seed: seeds the archive's ``w*`` and the variants' own generators (not torch's global RNG:
-            network initialisation draws from it, so seed it first for a reproducible run).
+        seed: seeds the variants' own generators (not torch's global RNG: network initialisation
+            draws from it, so seed it first for a reproducible run).
+        weights_seed: seeds the archive's fixed weights ``w*``, which are also the evaluation
+            weights: keep it fixed across training seeds so that seeds are compared on the same
+            weights (default: ``seed``).
         total_iterations: the number of updates of the run (lr and α* decay over it).
         device: where the networks, losses and archive live.
     """
@@ -92,6 +93,7 @@ class PPOAlgorithm(Algorithm):
         model: ModelConfig | Mapping[str, Any],
         *,
         seed: int = 0,
+        weights_seed: int | None = None,
         total_iterations: int = 1,
         device: torch.device | str = "cpu",
     ) -> None:
@@ -112,7 +114,11 @@ class PPOAlgorithm(Algorithm):
         if len(k) != 1:
             raise ConfigError(f"every group must have the same number of objectives, got {k}")
         self.archive = ParetoArchive(
-            k.pop(), capacity=c.archive_capacity, num_weights=c.num_eval_weights, seed=seed
+            k.pop(),
+            capacity=c.archive_capacity,
+            num_weights=c.num_eval_weights,
+            seed=seed if weights_seed is None else weights_seed,
+            normalisation=c.deviation,
         )
         self.losses: dict[str, LossModule] = {}
         for group, m in self.modules.items():
@@ -121,7 +127,11 @@ class PPOAlgorithm(Algorithm):
             self.losses[group] = loss.to(self.device)
         self.archive.to(self.device)
         self.params = self.parameters()
-        self.optimiser = torch.optim.Adam(self.params, lr=c.lr)
+        self.param_groups = self.network_parameters()
+        self.optimiser = torch.optim.Adam(
+            [{"params": ps, "name": name} for name, ps in self.param_groups.items() if ps],
+            lr=c.lr,
+        )
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
             self.optimiser,
             start_factor=1.0,
@@ -189,18 +199,40 @@ class PPOAlgorithm(Algorithm):
                 seen.setdefault(id(p), p)
         return list(seen.values())
 
+    def network_parameters(self) -> dict[str, list[nn.Parameter]]:
+        """Parameters by network, each once: ``actor`` (policy encoder and head), ``weights``
+        (the weight predictor) and ``critic`` (its encoder and head); each is clipped alone."""
+        groups: dict[str, dict[int, nn.Parameter]] = {"actor": {}, "weights": {}, "critic": {}}
+        for nets in self._unique_networks().values():
+            parts = {
+                "actor": (nets.encoder, nets.head),
+                "weights": (nets.weights,),
+                "critic": (nets.critic_encoder, nets.value_head),
+            }
+            for name, modules in parts.items():
+                for module in modules:
+                    for p in [] if module is None else module.parameters():
+                        groups[name].setdefault(id(p), p)
+        out = {name: list(ps.values()) for name, ps in groups.items()}
+        if sum(map(len, out.values())) != len(self.params):
+            raise RuntimeError("the losses train parameters outside the algorithm's networks")
+        return out
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """``epochs`` passes of shuffled minibatches over ``batch`` (a ``[*B, T]`` rollout).
 
         Returns the iteration's diagnostics: every ``loss_*`` summed over groups and averaged over
         minibatches, the other loss outputs averaged over groups too (vector ones as
-        ``name_i``), ``grad_norm`` (before clipping), ``lr`` and ``archive_size``.
+        ``name_i``), ``grad_norm_<network>`` (before clipping; each network is clipped to
+        ``max_grad_norm`` on its own, as MAPPO implementations clip actor and critic apart),
+        ``lr``, ``archive_size`` and ``archive_selected`` (distinct entries the ``w*`` select).
         """
         c = self.config
         with torch.no_grad():
             self.prepare(batch)
-        for loss in self.losses.values():  # alpha*: 1 -> 0 over the run
-            loss.anneal_alpha(self.iteration, max(1, self.total_iterations - 1))
+        if c.use_expert:  # alpha* of Eq. (12): 1 -> 0 over the run (no expert: PPO alone, 1)
+            for loss in self.losses.values():
+                loss.anneal_alpha(self.iteration, max(1, self.total_iterations - 1))
         data = batch.reshape(-1)
         sums: dict[str, float] = {}
         count = 0
@@ -210,8 +242,11 @@ class PPOAlgorithm(Algorithm):
                 total = self._minibatch_loss(data[idx], sums)
                 self.optimiser.zero_grad(set_to_none=True)
                 total.backward()
-                grad = torch.nn.utils.clip_grad_norm_(self.params, c.max_grad_norm)
-                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad)
+                for name, params in self.param_groups.items():
+                    if params:
+                        grad = torch.nn.utils.clip_grad_norm_(params, c.max_grad_norm)
+                        key = f"grad_norm_{name}"
+                        sums[key] = sums.get(key, 0.0) + float(grad)
                 self.optimiser.step()
                 count += 1
         self.scheduler.step()
@@ -219,11 +254,12 @@ class PPOAlgorithm(Algorithm):
         groups = len(self.losses)
         # losses: summed over groups (the objective minimised); diagnostics: averaged over them
         row = {
-            k: v / count if k.startswith("loss_") or k == "grad_norm" else v / (count * groups)
+            k: v / count if k.startswith(("loss_", "grad_norm")) else v / (count * groups)
             for k, v in sums.items()
         }
         row["lr"] = self.optimiser.param_groups[0]["lr"]
         row["archive_size"] = len(self.archive)
+        row["archive_selected"] = int(self.archive.assignment()[0].unique().numel())
         return row
 
     def _minibatch_loss(self, minibatch: TensorDictBase, sums: dict[str, float]) -> torch.Tensor:

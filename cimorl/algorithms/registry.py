@@ -14,6 +14,7 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from cimorl._utils import locate
 from cimorl.errors import ConfigError
 
 __all__ = ["AlgorithmEntry", "get_algorithm", "register", "registered", "to_config"]
@@ -51,10 +52,26 @@ def registered() -> dict[str, AlgorithmEntry]:
 
 
 def get_algorithm(name: str) -> AlgorithmEntry:
-    """The entry registered as ``name``; a ``ConfigError`` listing the known names otherwise."""
-    if name not in _REGISTRY:
-        raise ConfigError(f"unknown algo.algorithm={name!r}; registered: {sorted(_REGISTRY)}")
-    return _REGISTRY[name]
+    """The entry registered as ``name``, or of the class at ``"package.module:Class"``.
+
+    An import path imports the module (whose decorator registers the class), so an algorithm
+    defined outside cimorl needs no edit of cimorl. A ``ConfigError`` lists the known names.
+    """
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    if ":" in name:
+        try:
+            cls = locate(name)
+        except ImportError as err:
+            raise ConfigError(f"algo.algorithm={name!r} cannot be imported: {err}") from None
+        for entry in _REGISTRY.values():
+            if entry.cls is cls:
+                return entry
+        raise ConfigError(f"algo.algorithm={name!r} is not decorated with @register")
+    raise ConfigError(
+        f"unknown algo.algorithm={name!r}; registered: {sorted(_REGISTRY)} (or give "
+        "'package.module:Class' of a registered class)"
+    )
 
 
 def to_config(config_cls: type, config: Any) -> Any:

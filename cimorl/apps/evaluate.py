@@ -2,9 +2,10 @@
 
 Run ``cimorl-eval checkpoint=outputs/.../checkpoint.pt``. Options: ``out=DIR`` (default
 ``outputs/eval/<date>/<time>``), ``eval_weights=N`` (the first N weights of w*), ``seed=S`` (env
-seed of the evaluation), ``device=cpu``, ``normalise=true`` (metrics on min-max normalised fronts)
-and ``ref_point=[...]`` (hypervolume reference point). The output dir gets ``metrics.json``,
-``front.png``, ``normalised_returns.png``, ``trajectories.png`` and ``weights.png``
+seed of the evaluation), ``device=cpu`` and ``ref_point=[...]`` (hypervolume reference point, in
+the normalised units: 0 is the random policy). The output dir gets ``metrics.json``,
+``front.png``, ``critic_front.png``, ``normalised_returns.png``, ``trajectories.png`` and
+``weights.png``
 (``docs/evaluation.md``).
 """
 
@@ -23,7 +24,7 @@ from cimorl.training import evaluate_checkpoint
 
 __all__ = ["main"]
 
-log = logging.getLogger("cimorl.evaluate")
+log = logging.getLogger(__name__)
 
 
 @hydra.main(version_base="1.3", config_path="pkg://cimorl.conf", config_name="eval")
@@ -38,9 +39,7 @@ def _app(cfg: DictConfig) -> None:
         overrides["device"] = cfg.device
     ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
     try:
-        r = evaluate_checkpoint(
-            cfg.checkpoint, out, normalise=cfg.normalise, ref_point=ref, **overrides
-        )
+        r = evaluate_checkpoint(cfg.checkpoint, out, ref_point=ref, **overrides)
     except ConfigError as err:
         log.error("cimorl-eval: %s", err)
         raise SystemExit(2) from None

@@ -21,7 +21,7 @@ from cimorl.training import train
 
 __all__ = ["main"]
 
-log = logging.getLogger("cimorl.train")
+log = logging.getLogger(__name__)
 
 
 def _summary_text(summary: dict, out: Path) -> str:

@@ -8,8 +8,7 @@ out: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
 eval_weights: null   # the first N of w*; null: the run's experiment.eval_weights
 seed: null           # env seed of the evaluation; null: the run's experiment.eval_seed
 device: null         # null: the run's experiment.device
-normalise: false     # metrics on fronts min-max normalised over their own points
-ref_point: null      # [K] hypervolume reference point; null: the run's / derived
+ref_point: null      # [K] hypervolume reference, normalised units; null: the run's (0: the random policy)
 
 hydra:
   run:

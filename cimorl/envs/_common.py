@@ -355,6 +355,17 @@ class Scenario(abc.ABC):
         inf = float("inf")
         return [-inf] * self.num_objectives, [inf] * self.num_objectives
 
+    def return_upper_bound(self, state: TensorDictBase, max_steps: int) -> torch.Tensor | None:
+        """An analytic upper bound ``[*B, K]`` of the team-mean episode return from ``state``.
+
+        The best an episode of ``max_steps`` steps starting at ``state`` can pay each objective
+        (each objective on its own: the bound of one need not be reachable together with the
+        others'). Metrics normalise returns between a reference policy and this bound. ``None``
+        (the default): no analytic bound; the per-step reward bound times ``max_steps`` is used
+        where finite.
+        """
+        return None
+
     def validate_state(self, state: TensorDictBase, where: str = "state") -> None:
         """Raise a ``ValueError`` naming the leaf and the rule if ``state`` is not a valid state.
 

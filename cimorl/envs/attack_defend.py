@@ -191,6 +191,14 @@ class AttackDefendScenario(Scenario):
         high = [c.rw_attack] * (c.n_teams - 1) + [0.0]
         return low, high
 
+    def return_upper_bound(self, state: TensorDictBase, max_steps: int) -> torch.Tensor:
+        """Attack m: ``rw_attack`` at every remaining step (inside that opponent's home all
+        episode, a loose bound: the flight there is not subtracted); defence: 0."""
+        c = self.config
+        steps = (max_steps - state["step_count"]).clamp_min(0).to(torch.float32)  # [*B]
+        attack = (steps * c.rw_attack).unsqueeze(-1).expand(*steps.shape, c.n_teams - 1)
+        return torch.cat([attack, torch.zeros_like(attack[..., :1])], -1)
+
     # ------------------------------------------------------------------ core
     def reset(
         self,

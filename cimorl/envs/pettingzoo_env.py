@@ -210,7 +210,7 @@ class ScenarioParallelEnv(ParallelEnv):
         return obs, rew, terminations, truncations, infos
 
     def render(self) -> None:
-        """Rendering is done by :mod:`cimorl.envs.demo` from recorded states; nothing here."""
+        """Rendering is done by :mod:`cimorl.apps.env_demo` from recorded states; nothing here."""
         return None
 
     def close(self) -> None:

@@ -165,6 +165,18 @@ class ResourceAssignmentScenario(Scenario):
         high = [max(c.rw_delivery, shaping)] * c.n_consumers + [0.0, 0.0]
         return low, high
 
+    def return_upper_bound(self, state: TensorDictBase, max_steps: int) -> torch.Tensor:
+        """Deliveries: every agent that carries something consumer k demands delivers there once
+        (``RW``) after flying straight at it (the shaping telescopes to at most ``beta (|p_i -
+        ds_k| - R_k)_+``), averaged over the agents; collision and connectivity: 0."""
+        c = self.config
+        _, dist = self._consumer_geometry(state["pos"], state["consumer_pos"])  # [*B, N, K]
+        match = self._matches(state["supply"], state["demand"]).to(dist.dtype)
+        shaping = c.beta * (dist - c.consumer_radius).clamp_min(0.0)
+        deliveries = (match * (c.rw_delivery + shaping)).mean(-2)  # [*B, K]
+        zeros = deliveries.new_zeros(*deliveries.shape[:-1], 2)
+        return torch.cat([deliveries, zeros], -1)
+
     # ------------------------------------------------------------------ core
     def reset(self, batch_shape, generator=None, device=None) -> TensorDict:
         c = self.config

@@ -87,7 +87,8 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
     Args:
         num_objectives: ``K``, the size of every per-objective parameter.
         mode: ``"full"`` (the dynamics above), ``"no_sync"`` (``Xi`` mapped straight to the
-            concentration, no dynamics; the states pass through) or ``"no_clust"``
+            concentration through ``B (2 Xi - 1)``, the box of ``x2``, so that both modes reach
+            the same weights; no dynamics, the states pass through) or ``"no_clust"``
             (``So_Xi = So_x =`` row-normalised ``S``: one consensus per connected component).
         dt: substep size of the fixed-step integrator (ODE time units), checked against
             :func:`max_stable_dt`.
@@ -415,7 +416,9 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
 
         xi = xi.clamp(0.0, XI_MAX)
         if self.mode == "no_sync":
-            concentration = self.concentration(xi)
+            # Ξ in [0, 1] mapped onto x2's box [-B, B]: the same expressive range as the full
+            # model, whose x2 the concentration reads (a bare softmax(Ξ) caps w at e/(e+K-1))
+            concentration = self.concentration(self.input_gain * (2.0 * xi - 1.0))
         else:
             adjacency = require(tensordict, self.adjacency_key, type(self).__name__)
             check_shape(type(self).__name__, self.adjacency_key, adjacency, (*shape[:-1], n))

@@ -29,8 +29,10 @@ from cimorl.objectives.pareto import (
 )
 from cimorl.objectives.ppo import MultiObjectivePPOLoss
 from cimorl.objectives.scalarisation import (
+    deviation_scale,
     linear_scalarisation,
     normalised_deviation,
+    objective_deviation,
     tchebycheff_scalarisation,
     worst_objective,
 )
@@ -45,10 +47,12 @@ __all__ = [
     "VectorGAE",
     "archive_values",
     "crowding_distance",
+    "deviation_scale",
     "keep_out_of_state_dict",
     "linear_scalarisation",
     "non_dominated",
     "normalised_deviation",
+    "objective_deviation",
     "tchebycheff_scalarisation",
     "uniform_simplex",
     "worst_objective",

@@ -31,13 +31,17 @@ ArchiveSource = Literal["value", "value_target"]
 class CIMORLLoss(MultiObjectivePPOLoss):
     """The CIMORL loss (paper Sec. IV-B and V) as a TorchRL ``LossModule``.
 
-    With ``d_ji = |V_ji - v*_i| / (|v*_i| + eps)`` (``j`` agents, ``i`` objectives, ``v*`` the
-    archive's utopia, ``V`` the stored critic values):
+    With ``d_ji`` the archive's deviation of agent ``j``'s stored critic value on objective ``i``
+    (:func:`~cimorl.objectives.objective_deviation`: by default ``(v*_i - V_ji)_+ / (v*_i -
+    z^nad_i + eps)`` with the archive's utopia ``v*`` and nadir ``z^nad``; the archive's
+    ``normalisation="paper"`` gives Eq. (8)'s ``|V - v*| / (|v*| + eps)``) and ``s_i`` that
+    objective's denominator (:meth:`ParetoArchive.scale`):
 
     * ``j_max = argmax_i sum_j w_ji d_ji`` per sample (:func:`worst_objective`; Sec. IV-B, the
       ``j_max`` display), the worst weighted objective of the team;
-    * ``A_team = sum_j A_{j, j_max}``, the team advantage of that objective, on which the
-      policy's PPO-clip term runs (Sec. V, ``J_pi``) — see :class:`MultiObjectivePPOLoss` for
+    * ``A_team = sum_j A_{j, j_max} / s_{j_max}``, the team advantage of that objective in the
+      same units as the deviation (so that objectives of different scales weigh alike once
+      standardised), on which the policy's PPO-clip term runs (Sec. V, ``J_pi``) — see :class:`MultiObjectivePPOLoss` for
       ``loss_policy``, ``loss_expert`` (Eq. (12), the expert loss), ``loss_entropy`` and
       ``loss_critic``;
     * ``loss_weights`` (Sec. IV-B, the weight loss ``L_w``) on the log-density ``log W(ŵ | p_w)``
@@ -313,10 +317,15 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         if mask is not None:  # agents out of the team neither weigh in j_max nor in the sum
             weights = weights * mask.unsqueeze(-1)
             advantage = advantage * mask.unsqueeze(-1)
+        a = self.archive
         utopia = self._utopia().to(value.dtype)
-        j_max = worst_objective(weights, value, utopia, eps=self.archive.eps)  # [*B]
+        nadir = a.nadir.to(value.dtype)
+        j_max = worst_objective(
+            weights, value, utopia, nadir=nadir, normalisation=a.normalisation, eps=a.eps
+        )  # [*B]
+        advantage = advantage / a.scale().to(value.dtype)  # each objective in deviation units
         index = j_max[..., None, None].expand(*advantage.shape[:-1], 1)
-        team = advantage.gather(-1, index).squeeze(-1).sum(-1)  # sum_j A_{j, j_max}
+        team = advantage.gather(-1, index).squeeze(-1).sum(-1)  # sum_j A_{j, j_max} / s_{j_max}
         k = advantage.shape[-1]
         hist = torch.bincount(j_max.reshape(-1), minlength=k).to(value.dtype)
         return team, {"j_max_hist": hist / hist.sum().clamp_min(1)}

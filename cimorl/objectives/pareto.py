@@ -18,7 +18,11 @@ import torch
 from torch import nn
 
 from cimorl.objectives.dominance import crowding_distance, non_dominated, uniform_simplex
-from cimorl.objectives.scalarisation import normalised_deviation
+from cimorl.objectives.scalarisation import (
+    DeviationNormalisation,
+    deviation_scale,
+    normalised_deviation,
+)
 
 __all__ = ["ParetoArchive", "crowding_distance", "non_dominated", "uniform_simplex"]
 
@@ -36,6 +40,9 @@ class ParetoArchive(nn.Module):
       particular order; ``stamps`` ``[capacity]`` the insertion number of each row;
     * ``size``, ``num_inserted``, ``num_evicted``: scalar ``long`` counters;
     * ``utopia`` ``[K]``: ``v*``, ``-inf`` until the first insertion;
+    * ``nadir`` ``[K]``: ``z^nad``, the per-objective minimum of every vector inserted (front or
+      not), ``+inf`` until the first insertion; it never increases (the utopia's monotone rule,
+      mirrored), so the utopia-nadir range that normalises every deviation only widens;
     * ``weights`` ``[M, K]``: the fixed set ``w*`` (default 500 points uniform on the simplex,
       drawn once from ``seed``).
 
@@ -68,9 +75,13 @@ class ParetoArchive(nn.Module):
     4. with the default ``update_utopia=True``, ``utopia`` never decreases and equals the
        per-objective maximum of all inserted vectors, which the front also holds.
 
-    **Utopia.** The paper's monotone rule ``v*_i <- max(v*_i, max_{V in PF} V_i)``, applied at the
-    end of every :meth:`insert` (one insertion per rollout iteration reproduces the paper's
-    schedule) or by hand with :meth:`update_utopia`.
+    **Utopia and nadir.** The paper's monotone rule ``v*_i <- max(v*_i, max_{V in PF} V_i)``,
+    applied at the end of every :meth:`insert` (one insertion per rollout iteration reproduces the
+    paper's schedule) or by hand with :meth:`update_utopia`; the nadir follows
+    ``z^nad_i <- min(z^nad_i, min_V V_i)`` over the inserted vectors. Every deviation (assignment,
+    eviction votes, regret, and the losses and experts that read ``utopia``/``nadir``) is
+    :func:`~cimorl.objectives.objective_deviation` with ``normalisation`` (``"range"``:
+    ``(v* - V)_+ / (v* - z^nad + eps)``; ``"paper"``: Eq. (8)'s ``|V - v*| / (|v*| + eps)``).
 
     **Assignment, projection, regret.** Each ``w*_m`` is assigned the entry
     ``V*_m = argmin_{V in PF} L_{w*_m}(V)`` (:meth:`assignment`, with ``L`` the normalised
@@ -85,6 +96,8 @@ class ParetoArchive(nn.Module):
         seed: seed of the ``torch.Generator`` that draws ``w*``.
         weights: optional explicit ``[M, K]`` set ``w*`` (rows on the simplex).
         eps: the ``epsilon`` of the normalised deviation.
+        normalisation: ``"range"`` (default) or ``"paper"`` (Eq. (8) as printed), see
+            :func:`~cimorl.objectives.deviation_scale`.
         dtype: floating dtype of the stored values.
         device: device of the buffers.
 
@@ -109,6 +122,7 @@ class ParetoArchive(nn.Module):
     num_inserted: torch.Tensor
     num_evicted: torch.Tensor
     utopia: torch.Tensor
+    nadir: torch.Tensor
     weights: torch.Tensor
 
     def __init__(
@@ -120,10 +134,13 @@ class ParetoArchive(nn.Module):
         seed: int = 0,
         weights: torch.Tensor | None = None,
         eps: float = 1e-6,
+        normalisation: DeviationNormalisation = "range",
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
+        if normalisation not in ("range", "paper"):
+            raise ValueError(f"normalisation must be 'range' or 'paper', got {normalisation!r}")
         k = int(num_objectives)
         if k < 1:
             raise ValueError(f"num_objectives must be >= 1, got num_objectives={num_objectives}")
@@ -153,6 +170,7 @@ class ParetoArchive(nn.Module):
         self.num_objectives = k
         self.capacity = int(capacity)
         self.eps = float(eps)
+        self.normalisation = normalisation
         long = {"dtype": torch.long, "device": device}
         self.register_buffer("values", torch.zeros(capacity, k, dtype=dtype, device=device))
         self.register_buffer("stamps", torch.zeros(capacity, **long))
@@ -160,6 +178,7 @@ class ParetoArchive(nn.Module):
         self.register_buffer("num_inserted", torch.zeros((), **long))
         self.register_buffer("num_evicted", torch.zeros((), **long))
         self.register_buffer("utopia", torch.full((k,), float("-inf"), dtype=dtype, device=device))
+        self.register_buffer("nadir", torch.full((k,), float("inf"), dtype=dtype, device=device))
         self.register_buffer("weights", weights.detach().to(dtype=dtype, device=device).clone())
 
     # ------------------------------------------------------------------ state
@@ -198,7 +217,7 @@ class ParetoArchive(nn.Module):
 
         Args:
             values: ``[..., K]`` finite value vectors (any leading shape, flattened).
-            update_utopia: apply the monotone utopia update afterwards.
+            update_utopia: apply the monotone utopia (and nadir) update afterwards.
 
         Returns:
             ``[...]`` bool: which of the given vectors are entries after the insertion (a vector
@@ -226,14 +245,17 @@ class ParetoArchive(nn.Module):
         self.num_inserted += n_new
         if update_utopia:
             self.update_utopia()
+            if n_new:
+                self.nadir.copy_(torch.minimum(self.nadir, new.amin(0)))
         kept = torch.zeros(n_old + n_new, dtype=torch.bool, device=new.device)
         kept[survivors] = True
         return kept[n_old:].reshape(batch_shape)
 
     def _eviction_order(self, points: torch.Tensor, stamps: torch.Tensor) -> torch.Tensor:
         """Order ``[S]`` of non-dominated ``points`` [S, K], keep-first (see the class docstring)."""
-        utopia = torch.maximum(self.utopia, points.amax(0))  # the utopia after this insertion
-        lmat = normalised_deviation(self.weights.unsqueeze(-2), points, utopia, eps=self.eps)
+        utopia = torch.maximum(self.utopia, points.amax(0))  # the bounds after this insertion
+        nadir = torch.minimum(self.nadir, points.amin(0))
+        lmat = self._deviation(self.weights.unsqueeze(-2), points, utopia, nadir)
         votes = torch.bincount(lmat.argmin(-1), minlength=points.shape[0])  # [S]
         crowd = crowding_distance(points)  # [S]
         order = stamps.argsort(descending=True)  # least significant key first, stable sorts
@@ -259,6 +281,30 @@ class ParetoArchive(nn.Module):
         return self.utopia
 
     # ---------------------------------------------------------------- queries
+    def scale(self) -> torch.Tensor:
+        """``[K]``: each objective's deviation denominator (:func:`deviation_scale`), e.g. to scale
+        advantages the way the deviations are scaled."""
+        return deviation_scale(
+            self.utopia, self.nadir, normalisation=self.normalisation, eps=self.eps
+        )
+
+    def _deviation(
+        self,
+        weights: torch.Tensor,
+        values: torch.Tensor,
+        utopia: torch.Tensor | None = None,
+        nadir: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``L_w(V)`` of one vector per row, with the archive's bounds and normalisation."""
+        return normalised_deviation(
+            weights,
+            values,
+            self.utopia if utopia is None else utopia,
+            nadir=self.nadir if nadir is None else nadir,
+            normalisation=self.normalisation,
+            eps=self.eps,
+        )
+
     def deviation_matrix(self, weights: torch.Tensor | None = None) -> torch.Tensor:
         """``L_w(V)`` for every weight and every entry: ``max_i w_i |V_i - v*_i| / (|v*_i| + eps)``.
 
@@ -272,7 +318,7 @@ class ParetoArchive(nn.Module):
         """
         self._require_entries()
         w = self.weights if weights is None else self._check_values("weights", weights)
-        return normalised_deviation(w.unsqueeze(-2), self.front, self.utopia, eps=self.eps)
+        return self._deviation(w.unsqueeze(-2), self.front)
 
     def select(self, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Entry minimising ``L_w`` for each weight: ``argmin_{V in PF} L_w(V)``.
@@ -404,5 +450,5 @@ class ParetoArchive(nn.Module):
                 return table[target, chosen]
             best = torch.full((n,), float("inf"), dtype=lmat.dtype, device=lmat.device)
             best.scatter_reduce_(0, assign, lmat.gather(-1, owner).squeeze(-1), "amin")
-            own = normalised_deviation(weights, self.values[target], self.utopia, eps=self.eps)
+            own = self._deviation(weights, self.values[target])
             return best[target] - own

@@ -20,13 +20,16 @@ from typing import Literal
 import torch
 
 __all__ = [
+    "deviation_scale",
     "linear_scalarisation",
     "normalised_deviation",
+    "objective_deviation",
     "tchebycheff_scalarisation",
     "worst_objective",
 ]
 
 DeviationReduction = Literal["sum_max", "max_sum"]
+DeviationNormalisation = Literal["range", "paper"]
 
 
 def _check_pair(
@@ -157,17 +160,96 @@ def _align_objective_vector(
     return vec
 
 
+def deviation_scale(
+    utopia: torch.Tensor,
+    nadir: torch.Tensor | None = None,
+    *,
+    normalisation: DeviationNormalisation = "range",
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """The per-objective denominator of the deviation: ``v* - z^nad + eps`` or ``|v*| + eps``.
+
+    ``"range"`` (the default) divides by the utopia-nadir range of each objective, so a value
+    halfway between the worst and the best seen deviates by 0.5 whatever the objective's scale
+    and sign; ``"paper"`` is Eq. (8) as printed, ``|v*_i| + eps``, which is not scale-free and
+    blows up when the utopia is ~0 (collision and connectivity rewards are <= 0). Both agree when
+    the nadir is 0 and the utopia positive (the paper's "lower bound J = 0" assumption). The same
+    scale multiplies each objective's advantage in CIMORL (docs/objectives.md).
+
+    Args:
+        utopia: ``[..., K]`` utopia ``v*``.
+        nadir: ``[..., K]`` nadir ``z^nad`` (the archive's per-objective minimum); needed by
+            ``"range"``.
+        normalisation: ``"range"`` or ``"paper"``.
+        eps: keeps the denominator away from 0.
+
+    Examples:
+        >>> import torch
+        >>> deviation_scale(torch.tensor([4.0, 0.0]), torch.tensor([-4.0, -2.0]), eps=0.0)
+        tensor([8., 2.])
+        >>> deviation_scale(torch.tensor([4.0, 0.0]), normalisation="paper", eps=0.0)
+        tensor([4., 0.])
+    """
+    if normalisation == "paper":
+        return utopia.abs() + eps
+    if normalisation != "range":
+        raise ValueError(f"normalisation must be 'range' or 'paper', got {normalisation!r}")
+    if nadir is None:
+        raise ValueError(
+            "normalisation='range' needs the nadir z^nad (the per-objective minimum of the values "
+            "seen, ParetoArchive.nadir): pass nadir=, or normalisation='paper' for Eq. (8)"
+        )
+    if nadir.shape[-1:] != utopia.shape[-1:]:
+        raise ValueError(
+            f"nadir of shape {tuple(nadir.shape)} and utopia of shape {tuple(utopia.shape)} "
+            "must share the objective dim K"
+        )
+    return (utopia - nadir).clamp_min(0.0) + eps
+
+
+def objective_deviation(
+    values: torch.Tensor,
+    utopia: torch.Tensor,
+    nadir: torch.Tensor | None = None,
+    *,
+    normalisation: DeviationNormalisation = "range",
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Per-objective deviation from the utopia, ``[..., K]``, the one used everywhere.
+
+    ``"range"``: ``d_i = (v*_i - V_i)_+ / (v*_i - z^nad_i + eps)``, in ``[0, 1]`` for values
+    between the nadir and the utopia; ``"paper"``: ``d_i = |V_i - v*_i| / (|v*_i| + eps)``
+    (Eq. (8)). See :func:`deviation_scale`.
+
+    Examples:
+        >>> import torch
+        >>> objective_deviation(torch.tensor([0.0, -1.0]), torch.tensor([4.0, 0.0]),
+        ...                     torch.tensor([-4.0, -2.0]), eps=0.0)
+        tensor([0.5000, 0.5000])
+    """
+    scale = deviation_scale(utopia, nadir, normalisation=normalisation, eps=eps)
+    gap = utopia - values
+    gap = gap.abs() if normalisation == "paper" else gap.clamp_min(0.0)
+    return gap / scale
+
+
 def _deviation_terms(
     weights: torch.Tensor,
     values: torch.Tensor,
     utopia: torch.Tensor,
+    nadir: torch.Tensor | None,
+    normalisation: DeviationNormalisation,
     eps: float,
     agents: bool,
 ) -> torch.Tensor:
-    """``w_ji |V_ji - v*_i| / (|v*_i| + eps)``, broadcast ``[..., (N,) K]``."""
+    """``w_ji d_ji`` (:func:`objective_deviation`), broadcast ``[..., (N,) K]``."""
     _check_pair("weights", weights, "values", values, agents)
     utopia = _align_objective_vector("utopia", utopia, values, agents)
-    return weights * (values - utopia).abs() / (utopia.abs() + eps)
+    if nadir is not None:
+        nadir = _align_objective_vector("nadir", nadir, values, agents)
+    return weights * objective_deviation(
+        values, utopia, nadir, normalisation=normalisation, eps=eps
+    )
 
 
 def normalised_deviation(
@@ -175,6 +257,8 @@ def normalised_deviation(
     values: torch.Tensor,
     utopia: torch.Tensor,
     *,
+    nadir: torch.Tensor | None = None,
+    normalisation: DeviationNormalisation = "range",
     eps: float = 1e-6,
     agents: bool = False,
     reduction: DeviationReduction = "sum_max",
@@ -183,24 +267,26 @@ def normalised_deviation(
 
     The minimisation form of the Tchebycheff problem (paper Sec. IV-B, Eq. (8)), which stays
     meaningful for mixed-sign returns because it measures distances to the utopia ``v*``. With
-    ``j`` over agents and ``i`` over objectives, ``d_ji = |V_ji - v*_i| / (|v*_i| + eps)``:
+    ``j`` over agents, ``i`` over objectives and ``d_ji`` the deviation of
+    :func:`objective_deviation` (range-normalised by default, Eq. (8)'s ``|V - v*| / |v*|`` with
+    ``normalisation="paper"``):
 
     * ``agents=False``: ``L_w(V) = max_i w_i d_i`` per ``[..., K]`` row;
-    * ``agents=True, reduction="sum_max"`` (Eq. (8) as printed, plus ``eps``):
-      ``L_w(V) = sum_j max_i w_ji d_ji``;
-    * ``agents=True, reduction="max_sum"`` (Eq. (10), Eq. (9) and the
-      ``j_max`` of Sec. IV-B / V): ``V_max = max_i sum_j w_ji d_ji``, the worst weighted objective
-      of the team, which is the form consistent with Eq. (4).
+    * ``agents=True, reduction="sum_max"`` (Eq. (8)): ``L_w(V) = sum_j max_i w_ji d_ji``;
+    * ``agents=True, reduction="max_sum"`` (Eq. (10), Eq. (9) and the ``j_max`` of Sec. IV-B /
+      V): ``V_max = max_i sum_j w_ji d_ji``, the worst weighted objective of the team, which is
+      the form consistent with Eq. (4).
 
-    The two team forms coincide for one agent. ``eps`` is the paper's ``epsilon = 1e-6`` that keeps
-    the denominator away from 0.
+    The two team forms coincide for one agent.
 
     Args:
         weights: ``[..., K]`` (or ``[*B, N, K]`` with ``agents=True``), on the simplex.
         values: same shape as ``weights`` up to broadcasting; the value vectors ``V``.
         utopia: ``[K]`` or ``[..., K]`` (broadcast against ``values`` without its agent dim);
             the utopia ``v*``, one entry per objective.
-        eps: added to ``|v*_i|`` in the denominator.
+        nadir: the nadir ``z^nad``, shaped like ``utopia`` (needed by ``"range"``).
+        normalisation: ``"range"`` (default) or ``"paper"``, see :func:`deviation_scale`.
+        eps: keeps the denominator away from 0 (the paper's ``epsilon = 1e-6``).
         agents: whether dim -2 is the agent dim.
         reduction: ``"sum_max"`` or ``"max_sum"``; only used with ``agents=True``.
 
@@ -212,14 +298,14 @@ def normalised_deviation(
         >>> v_star = torch.tensor([2.0, 4.0])
         >>> V = torch.tensor([[1.0, 4.0], [2.0, 0.0]])  # [N=2, K=2]
         >>> w = torch.full((2, 2), 0.5)
-        >>> normalised_deviation(w, V, v_star, agents=True).round(decimals=4)  # 0.25 + 0.5
+        >>> normalised_deviation(w, V, v_star, normalisation="paper", agents=True).round(decimals=4)
         tensor(0.7500)
-        >>> normalised_deviation(w, V, v_star, agents=True, reduction="max_sum").round(decimals=4)
+        >>> normalised_deviation(w, V, v_star, nadir=torch.zeros(2), agents=True, reduction="max_sum")
         tensor(0.5000)
     """
     if reduction not in ("sum_max", "max_sum"):
         raise ValueError(f"reduction must be 'sum_max' or 'max_sum', got reduction={reduction!r}")
-    terms = _deviation_terms(weights, values, utopia, eps, agents)  # [..., (N,) K]
+    terms = _deviation_terms(weights, values, utopia, nadir, normalisation, eps, agents)
     if not agents:
         return terms.amax(-1)
     if reduction == "sum_max":
@@ -232,21 +318,25 @@ def worst_objective(
     values: torch.Tensor,
     utopia: torch.Tensor,
     *,
+    nadir: torch.Tensor | None = None,
+    normalisation: DeviationNormalisation = "range",
     eps: float = 1e-6,
     agents: bool = True,
 ) -> torch.Tensor:
     """Index ``j_max`` of the worst weighted objective (paper Sec. IV-B and Sec. V).
 
-    ``j_max = argmax_i sum_j w_ji |V_ji - v*_i| / (|v*_i| + eps)`` with ``j`` over agents (the
-    paper's displayed formula swaps the letters ``i`` and ``j``; this is the same quantity). The
-    CIMORL policy and weight losses use the team advantage of this objective. Ties go to the
-    lowest index.
+    ``j_max = argmax_i sum_j w_ji d_ji`` with ``j`` over agents and ``d`` the deviation of
+    :func:`objective_deviation` (the paper's displayed formula swaps the letters ``i`` and ``j``;
+    this is the same quantity). The CIMORL policy and weight losses use the team advantage of
+    this objective. Ties go to the lowest index.
 
     Args:
         weights: ``[*B, N, K]`` (or ``[..., K]`` with ``agents=False``), on the simplex.
         values: same shape as ``weights`` up to broadcasting.
         utopia: ``[K]`` or ``[*B, K]``.
-        eps: added to ``|v*_i|`` in the denominator.
+        nadir: shaped like ``utopia`` (needed by ``"range"``).
+        normalisation: ``"range"`` (default) or ``"paper"``.
+        eps: keeps the denominator away from 0.
         agents: whether dim -2 is the agent dim, summed before the ``argmax``.
 
     Returns:
@@ -255,10 +345,11 @@ def worst_objective(
     Examples:
         >>> import torch
         >>> V = torch.tensor([[[1.0, 4.0], [1.0, 3.0]]])  # [B=1, N=2, K=2]
-        >>> worst_objective(torch.full((1, 2, 2), 0.5), V, torch.tensor([2.0, 4.0]))
+        >>> worst_objective(torch.full((1, 2, 2), 0.5), V, torch.tensor([2.0, 4.0]),
+        ...                 nadir=torch.zeros(2))
         tensor([0])
     """
-    terms = _deviation_terms(weights, values, utopia, eps, agents)  # [..., (N,) K]
+    terms = _deviation_terms(weights, values, utopia, nadir, normalisation, eps, agents)
     if agents:
         terms = terms.sum(-2)
     return terms.argmax(-1)

@@ -46,23 +46,23 @@ class ChaseParallelEnv(ParallelEnv):
     """A toy PettingZoo env that is not built on cimorl's scenarios: agents chase a target on a line.
 
     Each agent moves by its action in [-1, 1] x ``speed`` and observes ``[position, target]``.
-    With ``n_objectives=2`` (MOMAland style) the reward is ``[-distance to target, -|action|]``
-    with ``reward_space``/``reward_spaces``; with ``n_objectives=None`` it is a plain scalar
+    With ``num_objectives=2`` (MOMAland style) the reward is ``[-distance to target, -|action|]``
+    with ``reward_space``/``reward_spaces``; with ``num_objectives=None`` it is a plain scalar
     PettingZoo env (no ``reward_space``). The episode lasts ``max_steps``.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "chase_v0"}
 
-    def __init__(self, n_agents: int = 3, n_objectives: int | None = 2, max_steps: int = 20):
+    def __init__(self, n_agents: int = 3, num_objectives: int | None = 2, max_steps: int = 20):
         super().__init__()
         self.possible_agents = [f"chaser_{i}" for i in range(n_agents)]
         self.agents: list[str] = []
-        self.n_objectives = n_objectives
+        self.num_objectives = num_objectives
         self.max_steps = max_steps
         self._obs_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self._act_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-        if n_objectives is not None:
-            box = spaces.Box(-np.inf, 0.0, (n_objectives,), np.float32)
+        if num_objectives is not None:
+            box = spaces.Box(-np.inf, 0.0, (num_objectives,), np.float32)
             self.reward_spaces = {a: box for a in self.possible_agents}
             self.reward_space = self.reward_spaces.__getitem__
         self._rng = np.random.default_rng()
@@ -87,10 +87,10 @@ class ChaseParallelEnv(ParallelEnv):
         act = np.array([np.clip(actions[a], -1, 1)[0] for a in self.agents], np.float32)
         self._pos = self._pos + 0.1 * act
         dist = np.abs(self._pos - self._target)
-        if self.n_objectives is None:
+        if self.num_objectives is None:
             rewards = {a: float(-dist[i]) for i, a in enumerate(self.agents)}
         else:
-            vec = np.zeros((len(self.agents), self.n_objectives), np.float32)
+            vec = np.zeros((len(self.agents), self.num_objectives), np.float32)
             vec[:, 0] = -dist
             vec[:, 1:] = -np.abs(act)[:, None]
             rewards = {a: vec[i] for i, a in enumerate(self.agents)}

@@ -12,6 +12,7 @@ Nothing here imports Hydra: the entry points in :mod:`cimorl.apps` compose the c
 from __future__ import annotations
 
 from cimorl.errors import ConfigError
+from cimorl.training.bounds import ReturnBounds, compute_bounds
 from cimorl.training.checkpoint import load_checkpoint, load_policy, save_checkpoint
 from cimorl.training.checkpoint_eval import FILES, evaluate_checkpoint
 from cimorl.training.collectors import EnvMaker, make_collector
@@ -24,10 +25,10 @@ from cimorl.training.config import (
     TrainConfig,
 )
 from cimorl.training.envs import make_env_factory
-from cimorl.training.evaluator import Evaluator, worst_return
+from cimorl.training.evaluator import Evaluator
 from cimorl.training.experiment import Experiment, train
 from cimorl.training.logging import make_logger
-from cimorl.training.rollouts import evaluate_fixed_weights, same_start
+from cimorl.training.rollouts import UniformRandomPolicy, evaluate_fixed_weights, same_start
 from cimorl.training.trainer import STOP, LoopState, Trainer, training_returns
 
 __all__ = [
@@ -43,8 +44,11 @@ __all__ = [
     "LoggerConfig",
     "LoopState",
     "ModelConfig",
+    "ReturnBounds",
     "TrainConfig",
     "Trainer",
+    "UniformRandomPolicy",
+    "compute_bounds",
     "evaluate_checkpoint",
     "evaluate_fixed_weights",
     "load_checkpoint",
@@ -56,5 +60,4 @@ __all__ = [
     "save_checkpoint",
     "train",
     "training_returns",
-    "worst_return",
 ]

@@ -106,7 +106,14 @@ def load_policy(
             env = make_env_factory(config.env, device)(1, 0)
         try:
             algorithm = build_algorithm(
-                config.algo, env, config.model, seed=config.seed, total_iterations=1, device=device
+                config.algo,
+                env,
+                config.model,
+                seed=config.seed,
+                total_iterations=max(
+                    1, config.experiment.total_frames // config.algo.frames_per_batch
+                ),
+                device=device,
             )
         except (KeyError, ValueError, RuntimeError) as err:
             raise ConfigError(

@@ -20,10 +20,11 @@ from torchrl.envs import Compose, TransformedEnv
 from cimorl._utils import scenario_of
 from cimorl.algorithms import Algorithm
 from cimorl.errors import ConfigError
-from cimorl.metrics import front_from_returns, normalised_returns, pareto_metrics, reference_point
+from cimorl.metrics import front_from_returns
+from cimorl.training.bounds import ReturnBounds
 from cimorl.training.checkpoint import load_checkpoint, load_policy
 from cimorl.training.envs import EnvFactory, make_env_factory
-from cimorl.training.evaluator import Evaluator, worst_return
+from cimorl.training.evaluator import Evaluator
 from cimorl.training.report import objective_names, to_jsonable
 
 __all__ = ["FILES", "evaluate_checkpoint"]
@@ -32,6 +33,7 @@ __all__ = ["FILES", "evaluate_checkpoint"]
 FILES = {
     "metrics": "metrics.json",
     "front": "front.png",
+    "critic_front": "critic_front.png",
     "normalised_returns": "normalised_returns.png",
     "trajectories": "trajectories.png",
     "weights": "weights.png",
@@ -44,40 +46,37 @@ def evaluate_checkpoint(
     path: Path | str,
     out_dir: Path | str,
     *,
-    normalise: bool = False,
     ref_point: list[float] | None = None,
     **overrides: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; write ``metrics.json`` and the plots of :data:`FILES` to ``out_dir``.
 
-    The returns come from :class:`~cimorl.training.evaluator.Evaluator`: one deterministic
-    episode per evaluation weight ``w*`` with the weights fixed, and the critic's front ``V_φ``
-    over all of ``w*`` pruned by k-means. The trajectory and weight plots come from one more
-    episode (one env, seeded), acted by the algorithm's own policy: CIMORL's weight predictor
-    chooses the weights, MOMAPPO draws them from its fixed set.
-
-    Reference points: without ``normalise``, the rollouts use ``ref_point`` or else the run's own
-    (fixed at its first evaluation, so the numbers compare with its ``metrics.json``), and the
-    critic front (discounted values, another scale) one derived from its points
-    (``min - 10 % of the range - 1e-3``). With ``normalise``, each front is min-max normalised
-    over its own points and both use ``ref_point`` or else the derived one.
+    The paper's protocol, with the run's own normalisation bounds (``bounds.json``: 0 is the
+    uniform-random policy, 1 the scenario's best), so the figures compare with the run's
+    ``metrics.json``: one deterministic episode per evaluation weight ``w*`` with the weights
+    fixed (the rollout front, undiscounted), and the critic's front ``V_φ`` over all of ``w*``
+    pruned by k-means (discounted, normalised with the discounted bounds). The trajectory and
+    weight plots come from one more episode (one env, seeded), acted by the algorithm's own
+    policy: CIMORL's weight predictor chooses the weights, MOMAPPO draws them from its fixed set.
 
     Args:
         path: a ``checkpoint.pt`` written by ``cimorl-train``.
         out_dir: output dir (created).
-        normalise: compute the metrics on min-max normalised fronts.
-        ref_point: ``[K]`` hypervolume reference point, see above.
+        ref_point: ``[K]`` hypervolume reference point in normalised units (default 0: the
+            random policy).
         **overrides: ``experiment.*`` fields of the run's config (:data:`OVERRIDABLE`), e.g.
-            ``eval_weights=64``, ``eval_seed=3``, ``device="cpu"``.
+            ``eval_weights=64``, ``eval_seed=3``, ``device="cpu"``. Another ``eval_seed`` keeps
+            the run's bounds (they were measured from the run's starts).
 
     Returns:
         What ``metrics.json`` holds: ``checkpoint, algo, env, seed, frames, iterations,
-        eval_seed, objectives [K], weights [W, K], returns [W, K], rollouts, critic`` (the
-        :func:`~cimorl.metrics.pareto_metrics` of each front, reference point and normalisation
-        included; ``critic`` is ``None`` for envs without a batched reset),
-        ``normalised_returns`` (``low``, ``high`` [K] and ``values`` [W, K] of the bar plot),
-        ``episode`` (seed, steps, team return, where the plotted weights come from) and
-        ``files`` (name -> path, ``None`` for a plot that could not be drawn).
+        eval_seed, objectives [K], weights [W, K], returns [W, K] (raw), returns_discounted,
+        bounds`` (the normalisation), ``rollouts`` and ``critic`` (the
+        :func:`~cimorl.metrics.pareto_metrics` of each front on the normalised scale, reference
+        point included; ``critic`` is ``None`` for envs without a batched reset),
+        ``normalised_returns`` ``[W, K]``, ``episode`` (seed, steps, team return, where the
+        plotted weights come from) and ``files`` (name -> path, ``None`` for a plot that could
+        not be drawn).
 
     Raises:
         ConfigError: a missing or foreign checkpoint, an unknown override.
@@ -103,17 +102,18 @@ def evaluate_checkpoint(
             f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
             "(the evaluation weights are the first points of w*)"
         )
-    run_ref = state["run"].get("ref_point")
+    bounds = ReturnBounds.from_dict(state["run"]["bounds"])
     evaluator = Evaluator(
         make_env,
         algorithm.archive.weights[: x.eval_weights].clone(),
+        bounds,
         max_steps=cfg.env.max_steps,
         seed=x.eval_seed,
         episodes=x.eval_episodes,
         kmeans_clusters=x.kmeans_clusters,
         rho=cfg.algo.rho,
-        ref_point=run_ref,
-        worst=worst_return(make_env(1, x.eval_seed), cfg.env.max_steps),
+        gamma=cfg.algo.gamma,
+        ref_point=ref_point if ref_point is not None else x.ref_point,
         cluster_seed=cfg.seed,
     )
     ev = evaluator.evaluate(
@@ -124,20 +124,32 @@ def evaluate_checkpoint(
     weights = evaluator.weights.cpu().numpy()
     returns = np.asarray(ev["returns"])  # [W, K]
     names = objective_names(make_env(1, x.eval_seed), returns.shape[1])
-    own_ref = None if normalise else evaluator.ref_point  # the run's own lives in raw units
-    rollouts = _front_metrics(
-        returns, weights, ref_point if ref_point is not None else own_ref, normalise
-    )
-    fronts = {"rollouts, w fixed per w*": front_from_returns(returns)}
-    critic = None
-    if "critic_front" in ev:
-        critic_front = np.asarray(ev["critic_front"])
-        critic = _front_metrics(critic_front, weights, ref_point if normalise else None, normalise)
-        fronts["critic V_φ over w*, k-means"] = critic_front
     title = f"{cfg.algo.name} on {cfg.env.name}"
-    files["front"] = plot_front(fronts, out / FILES["front"], objective_names=names, title=title)
+    fronts = {"rollouts, w fixed per w*": bounds.normalise(front_from_returns(returns))}
+    files["front"] = plot_front(
+        fronts, out / FILES["front"], objective_names=names, title=f"{title}: normalised returns"
+    )
+    if "critic_front" in ev:
+        discounted = {
+            "rollouts, discounted": bounds.normalise(
+                front_from_returns(np.asarray(ev["returns_discounted"])), discounted=True
+            ),
+            "critic V_φ over w*, k-means": bounds.normalise(
+                np.asarray(ev["critic_front"]), discounted=True
+            ),
+        }
+        files["critic_front"] = plot_front(
+            discounted,
+            out / FILES["critic_front"],
+            objective_names=names,
+            title=f"{title}: discounted (γ={bounds.gamma}), normalised",
+        )
     files["normalised_returns"] = plot_normalised_returns(
-        {cfg.algo.name: returns}, out / FILES["normalised_returns"], names, title=title
+        {cfg.algo.name: returns},
+        out / FILES["normalised_returns"],
+        names,
+        bounds=bounds.pair(),
+        title=title,
     )
     result = {
         "checkpoint": str(path.resolve()),
@@ -150,13 +162,11 @@ def evaluate_checkpoint(
         "objectives": names,
         "weights": weights,
         "returns": returns,
-        "rollouts": rollouts,
-        "critic": critic,
-        "normalised_returns": {
-            "low": returns.min(0),
-            "high": returns.max(0),
-            "values": normalised_returns({"runs": returns})["runs"],
-        },
+        "returns_discounted": ev["returns_discounted"],
+        "bounds": bounds.to_dict(),
+        "rollouts": ev["metrics"],
+        "critic": ev.get("critic_metrics"),
+        "normalised_returns": ev["normalised_returns"],
         "episode": episode,
         "files": {k: None if v is None else str(v) for k, v in files.items()},
     }
@@ -164,20 +174,6 @@ def evaluate_checkpoint(
     result = to_jsonable(result)
     (out / FILES["metrics"]).write_text(json.dumps(result, indent=2))
     return result
-
-
-def _front_metrics(
-    points: np.ndarray, weights: np.ndarray, ref: Any = None, normalise: bool = False
-) -> dict[str, Any]:
-    """:func:`pareto_metrics` with a derived reference point when ``ref`` is ``None``."""
-    bounds = None
-    space = points
-    if normalise:
-        low, high = points.min(0), points.max(0)
-        high = np.where(high > low, high, low + 1.0)  # a constant objective maps to 0
-        bounds, space = (low, high), (points - low) / (high - low)
-    ref = reference_point(space) if ref is None else np.asarray(ref, dtype=np.float64)
-    return pareto_metrics(points, weights, ref, bounds, reference=ref)
 
 
 def _plot_regions(env: Any, state: TensorDictBase) -> list[dict[str, Any]]:

@@ -9,6 +9,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, EnvBase, Transform, TransformedEnv
 
+from cimorl._utils import derived_seed
 from cimorl.errors import ConfigError
 from cimorl.training.envs import EnvFactory
 
@@ -21,14 +22,32 @@ _PORT_SPREAD = 1000
 
 
 class EnvMaker:
-    """Picklable constructor of a worker's env: the base env and fresh copies of the transforms."""
+    """Picklable constructor of one worker's env: its base env and its own transforms.
 
-    def __init__(self, make_env: EnvFactory, num_envs: int, transforms: list[Transform]) -> None:
-        self.make_env, self.num_envs, self.transforms = make_env, num_envs, transforms
+    The transforms are cloned here (detached from the training env, which would otherwise be
+    pickled with them); with a ``seed`` the env and every transform with a ``generator`` (e.g.
+    ``EpisodeWeights``) get seeds of their own, so that workers draw different episodes and a
+    multi-process run is reproducible.
+    """
+
+    def __init__(
+        self,
+        make_env: EnvFactory,
+        num_envs: int,
+        transforms: list[Transform],
+        seed: int | None = None,
+    ) -> None:
+        self.make_env, self.num_envs, self.seed = make_env, num_envs, seed
+        self.transforms = [t.clone() for t in transforms]
 
     def __call__(self) -> EnvBase:
-        base = self.make_env(self.num_envs, None)
-        return TransformedEnv(base, Compose(*[t.clone() for t in self.transforms]))
+        base = self.make_env(self.num_envs, self.seed)
+        transforms = [t.clone() for t in self.transforms]
+        for i, t in enumerate(transforms):
+            generator = getattr(t, "generator", None)
+            if self.seed is not None and isinstance(generator, torch.Generator):
+                generator.manual_seed(derived_seed(self.seed, i))
+        return TransformedEnv(base, Compose(*transforms))
 
 
 def make_collector(
@@ -40,7 +59,7 @@ def make_collector(
     total_frames: int,
     device: torch.device | str,
     workers: int = 1,
-    worker_env: EnvMaker | None = None,
+    worker_envs: list[EnvMaker] | None = None,
     **collector_kwargs: Any,
 ):
     """A TorchRL collector of ``policy`` on ``env`` (or on ``workers`` copies of ``worker_env``).
@@ -55,7 +74,7 @@ def make_collector(
         total_frames: frames to collect in all.
         device: the policy's device.
         workers: worker processes of the multi-process kinds.
-        worker_env: builds one worker's env (multi-process kinds).
+        worker_envs: one env constructor per worker (multi-process kinds).
         **collector_kwargs: the algorithm's own needs (e.g. ``reset_at_each_iter``).
     """
     if kind not in COLLECTORS:
@@ -73,13 +92,13 @@ def make_collector(
     multi = kind != "sync" or workers > 1
     if not multi:
         return Collector(env, policy, **kwargs)
-    if worker_env is None:
-        raise ValueError(f"experiment.collector={kind!r} needs worker_env")
+    if worker_envs is None or len(worker_envs) != workers:
+        raise ValueError(f"experiment.collector={kind!r} needs one worker env per worker")
     if kind in ("sync", "multi"):
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
         return MultiSyncCollector(
-            [worker_env] * workers,
+            list(worker_envs),
             policy,
             # workers see new weights only after update_policy_weights_ (torchrl 0.16's default)
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
@@ -88,7 +107,7 @@ def make_collector(
     from torchrl.collectors.distributed import DistributedCollector
 
     return DistributedCollector(
-        [worker_env] * workers,
+        list(worker_envs),
         policy,
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,

@@ -56,8 +56,11 @@ class ExperimentConfig:
     eval_every: int = MISSING  # in collector iterations; 0 = only at start and end
     eval_weights: int = MISSING  # evaluation rollouts: the first points of w*
     eval_episodes: int = MISSING  # initial states per weight (every weight starts from the same)
-    ref_point: list[float] | None = None  # hypervolume reference; None: the scenario's worst
+    ref_point: list[float] | None = (
+        None  # HV reference in normalised units; None: 0 (random policy)
+    )
     eval_seed: int = MISSING
+    weights_seed: int = MISSING  # seed of w*, fixed across training seeds
     kmeans_clusters: int = MISSING  # pruning of the critic's front
     checkpoint_every: int = MISSING  # in collector iterations
     resume: str | None = None  # path of a checkpoint to resume from
@@ -89,5 +92,4 @@ class EvalConfig:
     eval_weights: int | None = MISSING  # the first N of w*; null: the run's experiment.eval_weights
     seed: int | None = MISSING  # env seed; null: the run's experiment.eval_seed
     device: str | None = MISSING  # null: the run's experiment.device
-    normalise: bool = MISSING  # metrics on fronts min-max normalised over their own points
-    ref_point: list[float] | None = MISSING  # [K]; null: derived (see evaluate_checkpoint)
+    ref_point: list[float] | None = MISSING  # [K], normalised units; null: the run's

@@ -1,55 +1,50 @@
-"""Evaluation during training and of checkpoints: fixed-weight rollouts, the critic's front, metrics."""
+"""Evaluation during training and of checkpoints: the paper's protocol, on normalised returns.
+
+Two fronts per evaluation (Sec. VII), both measured on returns normalised per objective by the
+run's :class:`~cimorl.training.bounds.ReturnBounds` (0 = the uniform-random policy, 1 = the
+scenario's best):
+
+* the **rollout front**: deterministic rollouts with the weights fixed to each evaluation weight
+  (the first ``W`` points of ``w*``), every weight from the same initial states; undiscounted
+  team returns (the headline metrics);
+* the **critic front** (the paper's protocol): ``V_φ(z_0, w)`` over all of ``w*`` at one initial
+  state, pruned by k-means; discounted values, so it is normalised with the discounted bounds
+  and compared with the rollouts' discounted returns.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
-from cimorl._utils import scenario_of
 from cimorl.algorithms import Algorithm
-from cimorl.metrics import front_from_values, pareto_metrics, reference_point
+from cimorl.metrics import front_from_values, pareto_metrics
+from cimorl.training.bounds import ReturnBounds
 from cimorl.training.envs import EnvFactory
 from cimorl.training.rollouts import evaluate_fixed_weights, same_start
 
-__all__ = ["Evaluator", "worst_return"]
-
-#: how far below the worst possible return the default reference point sits
-_REF_MARGIN = 1e-3
-
-
-def worst_return(env: Any, max_steps: int) -> np.ndarray | None:
-    """The worst possible episode return ``[K]`` of a scenario env, or ``None`` if unbounded.
-
-    Per-step reward lower bound (``Scenario.reward_bounds``) times the episode length.
-    """
-    scenario = scenario_of(env)
-    if scenario is None:
-        return None
-    low = np.asarray(scenario.reward_bounds()[0], dtype=np.float64)
-    return low * max_steps if np.isfinite(low).all() else None
+__all__ = ["Evaluator"]
 
 
 class Evaluator:
     """Evaluates an algorithm the way every method is evaluated (Sec. VII).
 
-    Deterministic rollouts with the weights fixed per evaluation weight (the first ``weights``
-    points of ``w*``), every weight from the same ``episodes`` initial states, and the critic's
-    front ``V_φ`` over all of ``w*`` at one initial state, pruned by k-means; Pareto metrics on
-    one reference point for the whole run.
-
     Args:
         make_env: ``(num_envs, seed) -> env`` (untransformed).
-        weights: ``[W, K]`` evaluation weights.
+        weights: ``[W, K]`` evaluation weights (the first points of ``w*``).
+        bounds: the run's normalisation bounds.
         max_steps: episode length.
         seed: env seed of every evaluation (they are comparable).
         episodes: initial states per weight.
         kmeans_clusters: pruning of the critic's front.
         rho: Tchebycheff augmentation of the expected utility.
-        ref_point: the hypervolume reference ``[K]``; default: ``worst`` minus a margin, else
-            below the first evaluation's returns. Fixed at the first evaluation.
-        worst: the worst possible episode return ``[K]`` (:func:`worst_return`), if known.
+        gamma: the discount of the critic (and of the discounted rollout returns).
+        ref_point: the hypervolume reference in normalised units, ``[K]`` or a scalar; default 0
+            (the random policy: only what beats acting at random adds volume).
         cluster_seed: k-means ``random_state``.
     """
 
@@ -57,71 +52,94 @@ class Evaluator:
         self,
         make_env: EnvFactory,
         weights: torch.Tensor,
+        bounds: ReturnBounds,
         *,
         max_steps: int,
         seed: int,
         episodes: int = 1,
         kmeans_clusters: int = 20,
         rho: float = 0.01,
+        gamma: float = 0.99,
         ref_point: Any = None,
-        worst: np.ndarray | None = None,
         cluster_seed: int = 0,
     ) -> None:
-        self.worst = worst
         self.make_env = make_env
         self.weights = weights
+        self.bounds = bounds
         self.max_steps, self.seed, self.episodes = max_steps, seed, episodes
-        self.kmeans_clusters, self.rho, self.cluster_seed = kmeans_clusters, rho, cluster_seed
-        self.ref_point = None if ref_point is None else np.asarray(ref_point, dtype=np.float64)
+        self.kmeans_clusters, self.rho, self.gamma = kmeans_clusters, rho, gamma
+        self.cluster_seed = cluster_seed
+        k = weights.shape[-1]
+        ref = np.zeros(k) if ref_point is None else np.asarray(ref_point, dtype=np.float64)
+        self.ref_point = np.broadcast_to(ref, (k,)).astype(np.float64)
 
-    def default_ref_point(self, returns: np.ndarray) -> np.ndarray:
-        """The worst possible return minus a margin, else below ``returns`` ``[W, K]``."""
-        if self.worst is not None:
-            return self.worst - _REF_MARGIN
-        return reference_point(returns)
-
-    def metrics(self, returns: np.ndarray) -> dict[str, Any]:
-        """Pareto metrics of per-weight returns on the run's reference point (also the EU origin)."""
+    def metrics(self, points: Any, *, discounted: bool = False) -> dict[str, Any]:
+        """Pareto metrics of raw points ``[P, K]`` on the normalised scale (HV from ``ref_point``)."""
         weights = self.weights.cpu().numpy()
-        ref = self.ref_point
-        return pareto_metrics(returns, weights, ref, reference=ref, rho=self.rho)
+        m = pareto_metrics(
+            points,
+            weights,
+            self.ref_point,
+            self.bounds.pair(discounted=discounted),
+            reference=np.zeros_like(self.ref_point),
+            rho=self.rho,
+        )
+        m["units"] = ("discounted" if discounted else "undiscounted") + " returns, normalised"
+        return m
 
-    @torch.no_grad()
-    def rollout_returns(self, algorithm: Algorithm) -> np.ndarray:
-        """``[W, K]`` team returns of the deterministic policy at each evaluation weight."""
-        rollout = evaluate_fixed_weights(
+    def _score(self, returns: torch.Tensor) -> torch.Tensor:
+        """Raw returns ``[..., K]`` in the metrics' normalised units."""
+        return torch.as_tensor(self.bounds.normalise(returns.double().cpu().numpy()))
+
+    def rollout(self, policy: Callable, weights: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Fixed-weight rollouts of ``policy`` at ``weights`` from the evaluation's starts."""
+        return evaluate_fixed_weights(
             lambda n: self.make_env(n, self.seed),  # seeded: draws nothing from torch's RNG
-            algorithm.eval_policy(),
-            self.weights,
+            policy,
+            weights,
             self.max_steps,
             self.seed,
             episodes=self.episodes,
+            gamma=self.gamma,
         )
-        return rollout["returns"].cpu().numpy().astype(np.float64)
 
     @torch.no_grad()
     def critic_front(self, algorithm: Algorithm) -> np.ndarray | None:
-        """``V_φ`` over all of w* at the evaluation env's initial states, pruned by k-means."""
+        """``V_φ`` over all of w* at the evaluation env's initial state, pruned by k-means."""
         weights = algorithm.archive.weights
+        probe = self.make_env(1, self.seed)
+        if not isinstance(probe.reset().get("state", None), TensorDictBase):
+            return None  # no privileged state: the w* could not share one initial state
         env = self.make_env(weights.shape[0], self.seed)
-        if not env.batch_size:
-            return None
+        env.set_seed(self.seed)
         td = same_start(env, env.reset(), 1)  # every w* from the same initial state
         values = algorithm.critic_values(td, weights).cpu().numpy()
         return front_from_values(values, self.kmeans_clusters, seed=self.cluster_seed)
 
     def evaluate(self, algorithm: Algorithm, *, iteration: int, frames: int) -> dict[str, Any]:
-        """One evaluation: ``frames``, ``iteration``, ``returns`` [W, K], ``metrics``, ``critic_front``."""
-        returns = self.rollout_returns(algorithm)
-        if self.ref_point is None:  # fixed once: every evaluation of the run is comparable
-            self.ref_point = self.default_ref_point(returns)
+        """One evaluation.
+
+        Returns:
+            ``frames``, ``iteration``, ``returns`` and ``returns_discounted`` ``[W, K]`` (raw),
+            ``normalised_returns`` ``[W, K]``, ``metrics`` (rollout front, undiscounted,
+            normalised), ``metrics_discounted`` (the rollout front in the critic's units) and,
+            for batched envs, ``critic_front`` (raw values) and ``critic_metrics``.
+        """
+        with torch.no_grad():
+            rollout = algorithm.evaluation_rollout(self.rollout, self.weights, score=self._score)
+        returns = rollout["returns"].double().cpu().numpy()
+        discounted = rollout["returns_discounted"].double().cpu().numpy()
         result = {
             "frames": frames,
             "iteration": iteration,
             "returns": returns.tolist(),
+            "returns_discounted": discounted.tolist(),
+            "normalised_returns": self.bounds.normalise(returns).tolist(),
             "metrics": self.metrics(returns),
+            "metrics_discounted": self.metrics(discounted, discounted=True),
         }
         critic = self.critic_front(algorithm)
         if critic is not None:
             result["critic_front"] = critic.tolist()
+            result["critic_metrics"] = self.metrics(critic, discounted=True)
         return result

@@ -11,6 +11,7 @@ checkpoint, so that a resumed run continues exactly.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -20,13 +21,15 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
+from cimorl._utils import derived_seed
 from cimorl.algorithms import get_algorithm, to_config
 from cimorl.envs import ScenarioEnv
 from cimorl.errors import ConfigError
+from cimorl.training.bounds import ReturnBounds, compute_bounds
 from cimorl.training.checkpoint import load_checkpoint, save_checkpoint
 from cimorl.training.collectors import EnvMaker, make_collector
 from cimorl.training.envs import make_env_factory
-from cimorl.training.evaluator import Evaluator, worst_return
+from cimorl.training.evaluator import Evaluator
 from cimorl.training.hooks import (
     CheckpointEvery,
     EvaluateEvery,
@@ -50,6 +53,8 @@ __all__ = ["RESUME_SECTIONS", "Experiment", "train"]
 
 log = logging.getLogger("cimorl.training")
 
+#: random streams of the training seed for the collector workers (cimorl._utils.derived_seed)
+_WORKER_STREAM = 100
 #: config sections that must match for a checkpoint to be resumed
 RESUME_SECTIONS = ("env", "algo", "model")
 
@@ -77,6 +82,13 @@ class Experiment:
         entry.cls.check_budget(
             algo_cfg, num_envs=e.num_envs, max_steps=e.max_steps, total_frames=x.total_frames
         )
+        if x.total_frames % algo_cfg.frames_per_batch:
+            fit = max(1, x.total_frames // algo_cfg.frames_per_batch) * algo_cfg.frames_per_batch
+            raise ConfigError(
+                f"experiment.total_frames ({x.total_frames}) must be a multiple of "
+                f"algo.frames_per_batch ({algo_cfg.frames_per_batch}), e.g. {fit}: every "
+                "iteration collects one whole batch"
+            )
         self.total_iterations = x.total_frames // algo_cfg.frames_per_batch
         self.workers = max(2, x.collector_workers) if self._multi_process else 1
         if e.num_envs % self.workers:
@@ -98,21 +110,35 @@ class Experiment:
             self.base_env,
             cfg.model,
             seed=cfg.seed,
+            weights_seed=x.weights_seed,
             total_iterations=self.total_iterations,
             device=x.device,
         )
         self.env = TransformedEnv(self.base_env, Compose(*self.algorithm.transforms))
         self.names = objective_names(self.base_env, self.algorithm.num_objectives)
+        if self.resume_state is not None:
+            bounds = ReturnBounds.from_dict(self.resume_state["run"]["bounds"])
+        else:  # fixed seeds and the policy's own generator: nothing drawn from the global RNG
+            bounds = compute_bounds(
+                self.make_env,
+                max_steps=e.max_steps,
+                seed=x.eval_seed,
+                episodes=x.eval_episodes,
+                gamma=algo_cfg.gamma,
+                copies=x.eval_weights,
+            )
+        (self.out / "bounds.json").write_text(json.dumps(bounds.to_dict(), indent=2))
         self.evaluator = Evaluator(
             self.make_env,
             self.algorithm.archive.weights[: x.eval_weights].clone(),  # [W, K] of w*
+            bounds,
             max_steps=e.max_steps,
             seed=x.eval_seed,
             episodes=x.eval_episodes,
             kmeans_clusters=x.kmeans_clusters,
             rho=algo_cfg.rho,
+            gamma=algo_cfg.gamma,
             ref_point=x.ref_point,
-            worst=worst_return(self.base_env, e.max_steps),
             cluster_seed=cfg.seed,
         )
         self.state = LoopState()
@@ -148,10 +174,7 @@ class Experiment:
 
     def _restore(self, state: dict[str, Any]) -> None:
         self.algorithm.load_state_dict(state["algorithm"])
-        run = state["run"]
-        self.state = LoopState.from_state_dict(run)
-        if run.get("ref_point") is not None:
-            self.evaluator.ref_point = np.asarray(run["ref_point"], dtype=np.float64)
+        self.state = LoopState.from_state_dict(state["run"])
 
     def generators(self) -> dict[str, torch.Generator]:
         """The env's and the algorithm's own generators (saved for an exact resume)."""
@@ -163,8 +186,7 @@ class Experiment:
 
     def save_checkpoint(self, path: Path | None = None) -> Path:
         """Everything needed to resume exactly (written to a temporary file, then renamed)."""
-        ref = self.evaluator.ref_point
-        run = {**self.state.state_dict(), "ref_point": None if ref is None else ref.tolist()}
+        run = {**self.state.state_dict(), "bounds": self.evaluator.bounds.to_dict()}
         return save_checkpoint(
             path or self.out / "checkpoint.pt",
             {
@@ -189,20 +211,26 @@ class Experiment:
     def collector(self, total_frames: int):
         """The configured collector of the algorithm's policy for ``total_frames`` frames."""
         x, a = self.cfg.experiment, self.algorithm
-        worker_env = None
-        if self._multi_process:
-            worker_env = EnvMaker(
-                self.make_env, self.cfg.env.num_envs // self.workers, a.transforms
-            )
+        worker_envs = None
+        if self._multi_process:  # each worker its own share of the envs and its own seeds
+            worker_envs = [
+                EnvMaker(
+                    self.make_env,
+                    self.cfg.env.num_envs // self.workers,
+                    a.transforms,
+                    seed=derived_seed(self.cfg.seed, _WORKER_STREAM + i),
+                )
+                for i in range(self.workers)
+            ]
         return make_collector(
             x.collector,
             self.env,
             a.policy,
-            frames_per_batch=a.config.frames_per_batch,
+            frames_per_batch=a.frames_per_batch,
             total_frames=total_frames,
             device=torch.device(x.device),
             workers=self.workers,
-            worker_env=worker_env,
+            worker_envs=worker_envs,
             **a.collector_kwargs(),
         )
 
@@ -212,9 +240,7 @@ class Experiment:
         if not self.state.evaluations:
             self.state.evaluations.append(self.evaluate())
             self._evaluated(self.state.evaluations[-1])
-        remaining = (
-            self.total_iterations - self.state.iteration
-        ) * self.algorithm.config.frames_per_batch
+        remaining = (self.total_iterations - self.state.iteration) * self.algorithm.frames_per_batch
         if remaining <= 0:
             return self.finish()
         collector = self.collector(remaining)
@@ -251,10 +277,15 @@ class Experiment:
             log.warning(
                 "interrupted at iteration %d: the last checkpoint is kept", self.state.iteration
             )
+            close_logger(self.logger)
+            raise
+        except BaseException:
+            close_logger(self.logger)  # a wandb run is finished whatever ends the run
             raise
         finally:
             progress.close()
         if stop.iterations is not None and self.state.iteration >= stop.iterations:
+            close_logger(self.logger)
             return {"stopped_at": self.state.iteration}
         return self.finish()
 
@@ -277,13 +308,17 @@ class Experiment:
             "initial": {k: initial[k] for k in SUMMARY_METRICS},
             "final": {k: final[k] for k in SUMMARY_METRICS},
             "ref_point": self.evaluator.ref_point.tolist(),
+            "units": initial["units"],
+            "bounds": self.evaluator.bounds.to_dict(),
         }
         config = OmegaConf.to_container(cfg, resolve=True)
         write_metrics(
             self.out, summary=summary, initial=initial, final=final, state=state, config=config
         )
         write_csv(self.out / "metrics.csv", state.history)
-        files = plot_run(self.out, state, self.names, f"{cfg.algo.name} on {cfg.env.name}")
+        files = plot_run(
+            self.out, state, self.names, self.evaluator, f"{cfg.algo.name} on {cfg.env.name}"
+        )
         log_images(self.logger, {f"plots/{k}": p for k, p in files.items()}, state.frames)
         self.save_checkpoint()
         close_logger(self.logger)

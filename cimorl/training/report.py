@@ -75,18 +75,53 @@ def write_metrics(
     return path
 
 
-def plot_run(out: Path, state: LoopState, names: list[str], title: str) -> dict[str, Path]:
-    """``front.png`` (initial and final rollouts, final critic front) and ``learning_curves.png``."""
-    from cimorl.plots import plot_front, plot_learning_curves
+def plot_run(
+    out: Path, state: LoopState, names: list[str], evaluator: Any, title: str
+) -> dict[str, Path]:
+    """The run's figures, every front on the normalised scale (0 random policy, 1 best).
 
+    * ``front.png``: the rollout fronts (undiscounted) of the first and the last evaluation;
+    * ``critic_front.png``: the paper's critic front (discounted values over ``w*``, k-means)
+      beside the last rollouts' discounted returns: one unit, one axis;
+    * ``objectives.png``: per objective, the normalised return against the frames;
+    * ``learning_curves.png``: losses and training returns per iteration.
+    """
+    from cimorl.plots import plot_front, plot_learning_curves, plot_objective_curves
+
+    bounds = evaluator.bounds
     first, last = state.evaluations[0], state.evaluations[-1]
     fronts = {
-        "initial (rollouts)": front_from_returns(np.asarray(first["returns"])),
-        "final (rollouts)": front_from_returns(np.asarray(last["returns"])),
+        "initial (rollouts)": bounds.normalise(front_from_returns(np.asarray(first["returns"]))),
+        "final (rollouts)": bounds.normalise(front_from_returns(np.asarray(last["returns"]))),
+    }
+    files = {
+        "front": plot_front(
+            fronts, out / "front.png", objective_names=names, title=f"{title}: normalised returns"
+        )
     }
     if "critic_front" in last:
-        fronts["final (critic, k-means)"] = np.asarray(last["critic_front"])
-    files = {"front": plot_front(fronts, out / "front.png", objective_names=names, title=title)}
+        discounted = {
+            "final rollouts, discounted": bounds.normalise(
+                front_from_returns(np.asarray(last["returns_discounted"])), discounted=True
+            ),
+            "critic V_φ over w*, k-means": bounds.normalise(
+                np.asarray(last["critic_front"]), discounted=True
+            ),
+        }
+        files["critic_front"] = plot_front(
+            discounted,
+            out / "critic_front.png",
+            objective_names=names,
+            title=f"{title}: discounted (γ={bounds.gamma}), normalised",
+        )
+    files["objectives"] = plot_objective_curves(
+        [e["frames"] for e in state.evaluations],
+        np.asarray([e["normalised_returns"] for e in state.evaluations]),
+        evaluator.weights.cpu().numpy(),
+        out / "objectives.png",
+        names,
+        title=title,
+    )
     if state.history:
         steps = [r["frames"] for r in state.history]
         keys = [k for k in state.history[0] if k.startswith(("loss_", "return_obj"))]

@@ -3,7 +3,7 @@
 Every method is evaluated the same way (Sec. VII): the policy is conditioned on a given weight
 vector instead of its own predicted one, one env per weight, so that the returns of all weights
 come from one batched rollout. The team return of a weight is the mean over agents (and teams
-sharing the policy) of the episode's undiscounted return vectors.
+sharing the policy) of the episode's return vectors, undiscounted and discounted.
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import InteractionType, set_interaction_type
+from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
 from torchrl.envs import EnvBase, TransformedEnv
 
 from cimorl.envs import FixedWeights
 
-__all__ = ["evaluate_fixed_weights", "same_start"]
+__all__ = ["UniformRandomPolicy", "evaluate_fixed_weights", "same_start"]
 
 
 def same_start(env: EnvBase, td: TensorDictBase, starts: int) -> TensorDictBase:
@@ -35,6 +35,31 @@ def same_start(env: EnvBase, td: TensorDictBase, starts: int) -> TensorDictBase:
     return env.reset(TensorDict({"state": state[index].clone()}, batch_size=td.batch_size))
 
 
+class UniformRandomPolicy(TensorDictModuleBase):
+    """Actions drawn uniformly in each group's action box, from its own generator.
+
+    The reference policy of the metrics' lower bounds: what a user gets without learning.
+
+    Args:
+        action_spec: the env's ``full_action_spec`` (one bounded ``(group, "action")`` per group).
+        seed: seed of the policy's own ``torch.Generator`` (torch's global RNG is untouched).
+    """
+
+    def __init__(self, action_spec, seed: int = 0) -> None:
+        super().__init__()
+        self.specs = {g: action_spec[g, "action"] for g in action_spec.keys()}
+        self.in_keys = []
+        self.out_keys = [(g, "action") for g in self.specs]
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for g, spec in self.specs.items():
+            low, high = spec.space.low, spec.space.high
+            u = torch.rand(spec.shape, generator=self.generator, dtype=low.dtype)
+            tensordict.set((g, "action"), (low.cpu() + u * (high - low).cpu()).to(low.device))
+        return tensordict
+
+
 @torch.no_grad()
 def evaluate_fixed_weights(
     make_env: Callable[[int], EnvBase],
@@ -43,10 +68,14 @@ def evaluate_fixed_weights(
     max_steps: int,
     seed: int = 0,
     episodes: int = 1,
+    gamma: float = 1.0,
 ) -> dict[str, torch.Tensor]:
     """Roll out ``episodes`` deterministic episodes per weight; return per-weight team returns.
 
-    All weights start from the same ``episodes`` initial states (:func:`same_start`).
+    All weights start from the same ``episodes`` initial states (:func:`same_start`). Each env's
+    own end of episode is honoured: once an env is done its rewards stop counting (it is reset and
+    stepped on with the others, so envs that must not be stepped after their end, PettingZoo
+    ones, never are).
 
     Args:
         make_env: builds the evaluation env with the given number of envs (``W * episodes``).
@@ -57,11 +86,13 @@ def evaluate_fixed_weights(
         max_steps: episode length.
         seed: env seed, the same for every evaluation so that they are comparable.
         episodes: initial states per weight (returns are averaged over them).
+        gamma: discount of ``returns_discounted`` (``sum_t gamma^t r_t``, the critic's units).
 
     Returns:
-        ``returns`` ``[W, K]`` (team mean of the episode return, averaged over the episodes),
-        ``per_agent`` ``[W, episodes, N_total, K]`` and ``positions`` ``[T, N_total, dim]`` of the
-        first env (for trajectory plots).
+        ``returns`` and ``returns_discounted`` ``[W, K]`` (team mean of the episode return,
+        averaged over the episodes), ``per_agent`` ``[W, episodes, N_total, K]``, ``lengths``
+        ``[W, episodes]`` (steps until each episode's end) and ``positions`` ``[T, N_total, dim]``
+        of the first env (for trajectory plots).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -74,23 +105,37 @@ def evaluate_fixed_weights(
     td = env.reset()
     if env.batch_size:  # the base env branches from the shared starts; the weights stay
         td.update(same_start(base, td, episodes))
-    total = None
+    total = discounted = None
+    running = None  # [E, 1, 1]: envs whose episode has not ended yet
+    lengths = torch.zeros(w * episodes, dtype=torch.long)
     positions = []
     with set_interaction_type(InteractionType.DETERMINISTIC):
-        for _ in range(max_steps):
+        for t in range(max_steps):
             policy(td)
-            td = env.step(td)
-            rewards = torch.cat([td["next", g, "reward"] for g in groups], -2)  # [W*E, N, K]
-            total = rewards if total is None else total + rewards
-            state = td.get(("next", "state"), None)
+            out, td = env.step_and_maybe_reset(td)
+            rewards = torch.cat([out["next", g, "reward"] for g in groups], -2)  # [E, N, K]
+            if running is None:
+                running = torch.ones(
+                    rewards.shape[0], 1, 1, dtype=torch.bool, device=rewards.device
+                )
+                total, discounted = torch.zeros_like(rewards), torch.zeros_like(rewards)
+            live = running.to(rewards.dtype)
+            total = total + rewards * live
+            discounted = discounted + rewards * live * gamma**t
+            lengths += running.reshape(-1).cpu().long()
+            state = out.get(("next", "state"), None)
             if isinstance(state, TensorDict) and "pos" in state.keys():
                 positions.append(state["pos"][0].reshape(-1, state["pos"].shape[-1]).clone())
-            done = td["next", "done"]
-            td = td["next"]
-            if done.all():
+            running = running & ~out["next", "done"].reshape(-1, 1, 1)
+            if not running.any():
                 break
     per_agent = total.reshape(w, episodes, *total.shape[-2:])
-    out = {"returns": per_agent.mean((1, 2)), "per_agent": per_agent}
+    out = {
+        "returns": per_agent.mean((1, 2)),
+        "returns_discounted": discounted.reshape(w, episodes, *total.shape[-2:]).mean((1, 2)),
+        "per_agent": per_agent,
+        "lengths": lengths.reshape(w, episodes),
+    }
     if positions:
         out["positions"] = torch.stack(positions)
     return out

@@ -95,7 +95,8 @@ class Trainer:
                 state.iteration += 1
                 state.frames += batch.numel()
                 for op in self._ops["batch"]:
-                    batch = op(batch, state) or batch
+                    replaced = op(batch, state)
+                    batch = batch if replaced is None else replaced
                 row = self.algorithm.update(batch)
                 self.collector.update_policy_weights_()  # workers of multi-process collectors
                 for op in self._ops["update"]:

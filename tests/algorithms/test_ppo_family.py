@@ -77,8 +77,13 @@ def test_update_learns_from_a_batch_and_advances_the_schedules(algo):
     before = [p.detach().clone() for m in learning for p in moving(m)]
     row = a.update(collect(env, a))
     assert a.iteration == 1
-    for key in ("loss_policy", "loss_critic", "loss_entropy", "grad_norm", "lr", "archive_size"):
+    for key in ("loss_policy", "loss_critic", "loss_entropy", "lr", "archive_size"):
         assert key in row, key
+    networks = ("actor", "critic", "weights") if algo.startswith("cimorl") else ("actor", "critic")
+    assert sorted(k for k in row if k.startswith("grad_norm")) == sorted(
+        f"grad_norm_{n}" for n in networks
+    )
+    assert 1 <= row["archive_selected"] <= row["archive_size"]
     assert ("loss_weights" in row) == algo.startswith("cimorl")
     assert row["lr"] < a.config.lr  # the linear decay stepped
     assert row["archive_size"] > 0
@@ -96,6 +101,8 @@ def test_momappo_acts_from_given_weights_and_builds_no_weight_predictor():
     w = batch["agents", "weights"]  # one weight of the fixed set per env and episode
     assert torch.equal(w, w[:, :1, :1].expand_as(w))
     assert any(torch.allclose(w[0, 0, 0], s) for s in a.weight_set)
+    # trained on its own weights, a stream of the training seed: never on the evaluation's w*
+    assert not (a.weight_set[:, None] == a.archive.weights[None]).all(-1).any()
 
 
 def test_shared_networks_and_the_archive_are_saved_once_and_restore_exactly():
@@ -137,3 +144,25 @@ def test_budgets_that_do_not_fit_whole_episodes_are_refused():
         entry.cls.check_budget(config, num_envs=2, max_steps=10, total_frames=60)
     with pytest.raises(ConfigError, match=r"env\.num_envs must be >= 1"):
         entry.cls.check_budget(config, num_envs=0, max_steps=10, total_frames=60)
+
+
+def test_each_network_is_clipped_on_its_own(monkeypatch):
+    """A huge critic gradient must not shrink the actor's step (one clip over all would)."""
+    _, env, a = build("algo=cimorl", "algo.max_grad_norm=0.5", "algo.critic_coeff=1e4")
+    raw, clipped = [], []
+    clip = torch.nn.utils.clip_grad_norm_
+
+    def recording_clip(params, max_norm):
+        params = list(params)
+        raw.append(float(clip(params, max_norm)))  # the norm before clipping
+        grads = [p.grad.norm() for p in params if p.grad is not None]
+        clipped.append(float(torch.linalg.vector_norm(torch.stack(grads))))
+        return torch.tensor(raw[-1])
+
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", recording_clip)
+    row = a.update(collect(env, a))
+    assert row["grad_norm_critic"] > 100 * 0.5  # the critic's raw gradient is huge
+    names = [n for n, ps in a.param_groups.items() if ps] * (len(raw) // 3)
+    for name, before, after in zip(names, raw, clipped, strict=True):
+        # each network's norm is its own, capped at max_grad_norm: never scaled by another's
+        assert after == pytest.approx(min(0.5, before), rel=1e-4), name

@@ -58,34 +58,41 @@ def test_evaluate_checkpoint_writes_metrics_and_plots(algo, checkpoints, tmp_pat
     assert np.asarray(result["returns"]).shape == (w, k) and finite(result["returns"])
     assert np.asarray(result["weights"]).shape == (w, k)
     assert result["eval_seed"] == EVAL[algo].get("eval_seed", 12345) and result["algo"] == algo
-    for part in ("rollouts", "critic"):
+    bounds = result["bounds"]
+    assert all(len(bounds[key]) == k for key in ("low", "high", "low_discounted"))
+    assert all(h > lo for h, lo in zip(bounds["high"], bounds["low"], strict=True))
+    for part, units in (("rollouts", "undiscounted"), ("critic", "discounted")):
         m = result[part]
         assert all(math.isfinite(m[key]) for key in METRICS), part
-        assert len(m["ref_point"]) == k and m["normalisation"] is None
+        assert len(m["ref_point"]) == k and m["units"].startswith(units)
+        low, high = m["normalisation"]["low"], m["normalisation"]["high"]
+        key = "low" if units == "undiscounted" else "low_discounted"
+        assert low == bounds[key] and len(high) == k  # the run's own bounds
         assert all(len(p) == k for p in m["front"])  # all K objectives
-    norm = result["normalised_returns"]
-    assert np.asarray(norm["values"]).shape == (w, k) and finite(norm["values"])
-    assert len(norm["low"]) == len(norm["high"]) == k
+    norm = np.asarray(result["normalised_returns"])
+    expected = (np.asarray(result["returns"]) - bounds["low"]) / (
+        np.asarray(bounds["high"]) - bounds["low"]
+    )
+    np.testing.assert_allclose(norm, expected, rtol=1e-10)
     episode = result["episode"]
     assert episode["steps"] == 10 and finite(episode["team_return"])
     source = "concentration" if algo == "cimorl" else "fixed weights"
     assert episode["weights_source"].startswith(source)
-    if not EVAL[algo]:  # the run's own weights, env seed and reference point
+    if not EVAL[algo]:  # the run's own weights, env seed, bounds and reference point
         run = json.loads((checkpoints[algo].parent / "metrics.json").read_text())
         assert result["returns"] == run["evaluations"][-1]["returns"]
-        assert result["rollouts"]["ref_point"] == run["evaluations"][0]["metrics"]["ref_point"]
+        assert result["rollouts"] == run["evaluations"][-1]["metrics"]
+        assert result["bounds"] == run["summary"]["bounds"]
 
 
-def test_normalise_and_ref_point_are_used_and_recorded(checkpoints, tmp_path):
-    result = evaluate_checkpoint(
-        checkpoints["momappo"], tmp_path, normalise=True, ref_point=[-0.5] * 2
-    )
+def test_the_reference_point_is_in_normalised_units_and_recorded(checkpoints, tmp_path):
+    low = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "a", ref_point=[-0.5] * 2)
+    high = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "b")
     for part in ("rollouts", "critic"):
-        assert result[part]["ref_point"] == [-0.5, -0.5]
-        bounds = result[part]["normalisation"]
-        assert len(bounds["low"]) == len(bounds["high"]) == 2
-        assert all(0.0 <= x <= 1.0 for p in result[part]["front"] for x in p)
-        assert math.isfinite(result[part]["hypervolume"])
+        assert low[part]["ref_point"] == [-0.5, -0.5] and high[part]["ref_point"] == [0.0, 0.0]
+        # a lower reference point (half the random policy's gap) adds volume
+        assert low[part]["hypervolume"] > high[part]["hypervolume"]
+        assert math.isfinite(low[part]["hypervolume"])
 
 
 def test_missing_or_foreign_checkpoints_stop_with_one_clear_error(tmp_path, monkeypatch, caplog):
@@ -103,7 +110,10 @@ def test_missing_or_foreign_checkpoints_stop_with_one_clear_error(tmp_path, monk
     argv = [f"checkpoint={tmp_path / 'nope.pt'}", f"out={tmp_path / 'o'}"]
     quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
     monkeypatch.setattr(sys, "argv", ["cimorl-eval", *argv, *quiet])
-    with caplog.at_level(logging.ERROR, logger="cimorl.evaluate"), pytest.raises(SystemExit) as e:
+    with (
+        caplog.at_level(logging.ERROR, logger="cimorl.apps.evaluate"),
+        pytest.raises(SystemExit) as e,
+    ):
         main()
     assert e.value.code == 2
     assert "nope.pt' does not exist" in caplog.text

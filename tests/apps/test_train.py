@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from _common import TINY, make_cfg
@@ -32,6 +33,15 @@ def check_run(out: Path, summary: dict) -> None:
     for part in ("initial", "final"):
         for key in ("hypervolume", "expected_utility"):
             assert math.isfinite(data["summary"][part][key])
+    bounds = data["summary"]["bounds"]  # the metrics state their normalisation
+    assert bounds == json.loads((out / "bounds.json").read_text())
+    k = len(bounds["low"])
+    assert all(h > lo for h, lo in zip(bounds["high"], bounds["low"], strict=True))
+    last = data["evaluations"][-1]
+    assert last["metrics"]["normalisation"] == {"low": bounds["low"], "high": bounds["high"]}
+    assert len(last["returns"][0]) == len(last["normalised_returns"][0]) == k
+    for name in ("objectives.png", "critic_front.png"):
+        assert (out / name).stat().st_size > 0, name
     assert summary["frames"] == 40
     assert all(math.isfinite(v) for row in data["evaluations"] for r in row["returns"] for v in r)
 
@@ -69,7 +79,7 @@ def test_pettingzoo_env_without_vector_rewards_is_refused(tmp_path):
     cfg = make_cfg(
         "env=pettingzoo",
         "env.options.import_path=cimorl.testing:ChaseParallelEnv",
-        "+env.options.kwargs.n_objectives=null",
+        "+env.options.kwargs.num_objectives=null",
     )
     with pytest.raises(ConfigError, match="no vector reward"):
         Experiment(cfg, tmp_path)
@@ -218,7 +228,12 @@ def test_batches_must_hold_whole_episodes(tmp_path):
         Experiment(make_cfg("algo.frames_per_batch=30"), tmp_path)
     with pytest.raises(ConfigError, match="collector_workers"):
         Experiment(
-            make_cfg("env.num_envs=3", "algo.frames_per_batch=30", "experiment.collector=multi"),
+            make_cfg(
+                "env.num_envs=3",
+                "algo.frames_per_batch=30",
+                "experiment.total_frames=60",
+                "experiment.collector=multi",
+            ),
             tmp_path,
         )
     with pytest.raises(ConfigError, match="eval_weights"):
@@ -255,6 +270,10 @@ def test_a_short_run_visibly_learns(tmp_path):
     )
     summary = train(cfg, tmp_path)
     initial, final = summary["initial"], summary["final"]
-    # on the worst-case reference point (distant) the gains are a few to tens of percent
-    assert final["expected_utility"] > initial["expected_utility"] * 1.02
-    assert final["hypervolume"] > initial["hypervolume"] * 1.1
+    # on returns normalised between the random policy (0) and the best (1): the untrained
+    # policy's agents pile up in the centre and collide far more than random ones; a short run
+    # cuts the collisions, the objective the Tchebycheff utility is held back by
+    assert final["expected_utility"] > initial["expected_utility"] + 0.1
+    evaluations = json.loads((tmp_path / "metrics.json").read_text())["evaluations"]
+    collision = [np.mean(np.asarray(e["normalised_returns"])[:, 4]) for e in evaluations]
+    assert collision[-1] > collision[0] + 0.5

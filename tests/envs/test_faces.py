@@ -15,6 +15,7 @@ from pettingzoo.test import parallel_api_test
 from tensordict import TensorDict
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import check_env_specs
+from toy_scenario import BeaconEnv
 
 from cimorl.envs import (
     AttackDefendEnv,
@@ -35,6 +36,7 @@ FACES = [
     pytest.param(lambda n, seed: AttackDefendEnv(num_envs=n, seed=seed, n_teams=2, n_agents=2, dim=3, max_steps=12), id="attack-defend-3d"),
     pytest.param(lambda n, seed: ResourceAssignmentParallelEnv(n_agents=3, max_steps=12), id="resource-pettingzoo"),
     pytest.param(lambda n, seed: AttackDefendParallelEnv(max_steps=12, **SMALL_AD), id="attack-defend-pettingzoo"),
+    pytest.param(lambda n, seed: BeaconEnv(num_envs=n, seed=seed, max_steps=12), id="toy-beacons"),
 ]
 # fmt: on
 NUM_ENVS = 4

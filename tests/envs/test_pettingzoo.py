@@ -45,7 +45,7 @@ class IndexEveryAgent:
 
 # ---------------------------------------------------------------- reward shapes
 def test_a_reward_of_the_wrong_shape_raises():
-    env = MOPettingZooWrapper(ScalarRewards(n_objectives=2), seed=0)
+    env = MOPettingZooWrapper(ScalarRewards(num_objectives=2), seed=0)
     td = env.reset()
     td.update(seeded_actions(env, torch.Generator().manual_seed(0)))
     with pytest.raises(
@@ -55,7 +55,7 @@ def test_a_reward_of_the_wrong_shape_raises():
 
 
 def test_single_objective_envs_may_return_scalars():
-    env = MOPettingZooWrapper(ChaseParallelEnv(n_objectives=None), seed=0)
+    env = MOPettingZooWrapper(ChaseParallelEnv(num_objectives=None), seed=0)
     assert env.rollout(3)["next", "chaser", "reward"].shape == (3, 3, 1)
 
 

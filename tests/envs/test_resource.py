@@ -434,10 +434,10 @@ def test_wrapper_keeps_vector_rewards():
 
 
 def test_wrapper_on_third_party_envs_single_and_multi_objective():
-    mo = MOPettingZooWrapper(ChaseParallelEnv(n_objectives=2), seed=0)
+    mo = MOPettingZooWrapper(ChaseParallelEnv(num_objectives=2), seed=0)
     check_env_specs(mo, seed=0)
     assert mo.rollout(3)["next", "chaser", "reward"].shape == (3, 3, 2)
-    so = MOPettingZooWrapper(ChaseParallelEnv(n_objectives=None), seed=0)
+    so = MOPettingZooWrapper(ChaseParallelEnv(num_objectives=None), seed=0)
     check_env_specs(so, seed=0)
     assert so.rollout(3)["next", "chaser", "reward"].shape == (3, 3, 1)
 

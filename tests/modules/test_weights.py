@@ -311,9 +311,24 @@ def test_no_sync_maps_the_embedding_straight_to_the_concentration():
     xi = torch.tensor([[[1.0, 0.0, 0.5], [0.0, 1.0, 0.0]]])
     x2 = torch.full((1, 2, 3), 0.3)
     out = module(_td(xi, x2=x2))
-    expected = module.concentration_min + 3.0 * torch.softmax(xi, -1)
+    b = module.input_gain.detach()  # Xi in [0, 1] onto x2's box [-B, B]
+    expected = module.concentration_min + 3.0 * torch.softmax(b * (2 * xi - 1), -1)
     torch.testing.assert_close(out["agents", "concentration"], expected)
     torch.testing.assert_close(out["next", "agents", "x2"], x2)  # states pass through
+
+
+def test_no_sync_reaches_the_weights_of_the_full_model():
+    """The ablation's cap on a weight is the full model's (x2 at the edge of its box), not e/(e+K-1)."""
+    k = 6
+    full = OpinionDynamicsWeights(k, concentration_scale=float(k))
+    ablation = OpinionDynamicsWeights(k, mode="no_sync", concentration_scale=float(k))
+    xi = torch.zeros(1, 1, k)
+    xi[..., 0] = 1.0  # all preference on objective 0
+    conc = ablation(_td(xi))["agents", "concentration"]
+    mean = conc / conc.sum(-1, keepdim=True)
+    edge = full.concentration(torch.cat([full.input_gain[:1], -full.input_gain[1:]]).detach())
+    torch.testing.assert_close(mean[0, 0, 0], (edge / edge.sum())[0])
+    assert mean[0, 0, 0] > torch.e / (torch.e + k - 1) + 0.1  # the old softmax(Xi) cap
 
 
 # ---------------------------------------------------------------------------- decentralisation

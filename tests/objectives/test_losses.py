@@ -369,9 +369,16 @@ def test_policy_loss_is_minus_the_team_advantage_at_unit_ratio(setup):
 def test_cimorl_team_advantage_is_that_of_the_worst_weighted_objective(setup):
     _, td, loss = setup
     w, v, a = td["agents", "weights"], td["agents", "state_value"], td["agents", "advantage"]
-    j_max = worst_objective(w, v, loss.archive.utopia)  # [N_ENVS, T]
+    archive = loss.archive
+    j_max = worst_objective(w, v, archive.utopia, nadir=archive.nadir)  # [N_ENVS, T]
+    # each objective's advantage in the deviation's units: divided by its utopia-nadir range
+    scale = archive.utopia - archive.nadir + archive.eps
     expected = torch.stack(
-        [a[b, t, :, j_max[b, t]].sum() for b in range(N_ENVS) for t in range(T)]
+        [
+            a[b, t, :, j_max[b, t]].sum() / scale[j_max[b, t]]
+            for b in range(N_ENVS)
+            for t in range(T)
+        ]
     ).reshape(N_ENVS, T)
     torch.testing.assert_close(loss.team_advantage(td), expected)
     # and it is neither the linear nor a fixed-objective scalarisation in general

@@ -123,6 +123,8 @@ def test_archive_invariants(batches, capacity, k):
         unbounded.insert(torch.cat([archive.front, values]))
         kept = archive.insert(values)
         inserted += values.tolist()
+        # the nadir is the running minimum of everything inserted, the front's or not
+        unbounded.nadir.copy_(torch.tensor(inserted).amin(0))
         front = archive.front
         front_rows = front.tolist()
         # 1. no entry is dominated by, or equal to, another entry
@@ -153,6 +155,8 @@ def test_archive_invariants(batches, capacity, k):
         torch.testing.assert_close(archive.utopia, running_max)
         torch.testing.assert_close(front.amax(0), running_max)
         previous_utopia = archive.utopia.clone()
+        # 5. nadir: the running minimum of every inserted vector, so the range only widens
+        torch.testing.assert_close(archive.nadir, torch.tensor(inserted).amin(0))
     assert int(archive.num_inserted) == len(inserted)
 
 
@@ -252,7 +256,7 @@ def test_state_dict_round_trip():
     for name, value in archive.state_dict().items():
         assert torch.equal(restored.state_dict()[name], value), name
     assert set(archive.state_dict()) == {
-        "values", "stamps", "size", "num_inserted", "num_evicted", "utopia", "weights"
+        "values", "stamps", "size", "num_inserted", "num_evicted", "utopia", "nadir", "weights"
     }  # fmt: skip
     # both continue identically
     more = torch.randn(30, 3, generator=torch.Generator().manual_seed(10)) + 0.5
@@ -275,15 +279,23 @@ def test_weights_are_seeded_and_float64_works():
 
 
 # --------------------------------------------------------------------------- assignment, projection
-def test_assignment_is_the_argmin_of_the_deviation():
+@pytest.mark.parametrize("normalisation", ["range", "paper"])
+def test_assignment_is_the_argmin_of_the_deviation(normalisation):
     archive = _random_front(1)
+    archive.normalisation = normalisation
     index, v_star = archive.assignment()
     m = archive.weights.shape[0]
     assert index.shape == (m,) and v_star.shape == (m, 3)
     torch.testing.assert_close(v_star, archive.front[index])
     # brute force: L_{w*_m}(V*_m) <= L_{w*_m}(V) for every entry V
     for i in range(m):
-        losses = normalised_deviation(archive.weights[i], archive.front, archive.utopia)
+        losses = normalised_deviation(
+            archive.weights[i],
+            archive.front,
+            archive.utopia,
+            nadir=archive.nadir,
+            normalisation=normalisation,
+        )
         assert losses[index[i]] == losses.min()
     assert archive.supported()[index].all()
     assert int(archive.supported().sum()) == index.unique().numel()
@@ -310,7 +322,9 @@ def _brute_force_regret(archive: ParetoArchive, w_hat: torch.Tensor, v: torch.Te
     front, u, ws = archive.front, archive.utopia, archive.weights
 
     def loss(w, value):
-        return normalised_deviation(w, value, u, eps=archive.eps)
+        return normalised_deviation(
+            w, value, u, nadir=archive.nadir, normalisation=archive.normalisation, eps=archive.eps
+        )
 
     assign = [int(loss(w, front).argmin()) for w in ws]
     supported = sorted(set(assign))
@@ -322,9 +336,11 @@ def _brute_force_regret(archive: ParetoArchive, w_hat: torch.Tensor, v: torch.Te
     return min(float(loss(ws[i], front[target]) - loss(w_hat, front[target])) for i in optimal)
 
 
+@pytest.mark.parametrize("normalisation", ["range", "paper"])
 @pytest.mark.parametrize("kind", ["selection", "paper"])
-def test_regret_matches_brute_force(kind):
+def test_regret_matches_brute_force(kind, normalisation):
     archive = _random_front(5, n=25)
+    archive.normalisation = normalisation
     g = torch.Generator().manual_seed(6)
     w_hat = uniform_simplex(12, 3, g)
     v = torch.rand(12, 3, generator=g) * 2 - 0.5

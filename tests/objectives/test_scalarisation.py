@@ -13,9 +13,11 @@ from hypothesis import strategies as st
 
 import cimorl.objectives.scalarisation as scal
 from cimorl.objectives import (
+    deviation_scale,
     linear_scalarisation,
     non_dominated,
     normalised_deviation,
+    objective_deviation,
     tchebycheff_scalarisation,
     uniform_simplex,
     worst_objective,
@@ -105,7 +107,9 @@ def test_normalised_deviation_matches_paper(reduction):
     w = uniform_simplex(15, 4, g, dtype=torch.float64).reshape(5, 3, 4)  # [B=5, N=3, K=4]
     V = torch.randn(5, 3, 4, generator=g, dtype=torch.float64)
     v_star = torch.tensor([1.0, -2.0, 0.5, 0.0], dtype=torch.float64)  # mixed signs, and 0
-    out = normalised_deviation(w, V, v_star, agents=True, reduction=reduction)
+    out = normalised_deviation(
+        w, V, v_star, normalisation="paper", agents=True, reduction=reduction
+    )
     assert out.shape == (5,)
     assert (out >= 0).all()
     for b in range(5):
@@ -118,34 +122,65 @@ def test_normalised_deviation_per_batch_utopia_and_single_vectors():
     w = uniform_simplex(6, 2, g).reshape(3, 2, 2)  # [B=3, N=2, K=2]
     V = torch.rand(3, 2, 2, generator=g)
     v_star = torch.rand(3, 2, generator=g) + 1.0  # one utopia per batch element: [B, K]
-    out = normalised_deviation(w, V, v_star, agents=True)
+    nadir = torch.zeros(3, 2)
+    out = normalised_deviation(w, V, v_star, nadir=nadir, agents=True)
     for b in range(3):
-        torch.testing.assert_close(out[b], normalised_deviation(w[b], V[b], v_star[b], agents=True))
+        torch.testing.assert_close(
+            out[b], normalised_deviation(w[b], V[b], v_star[b], nadir=nadir[b], agents=True)
+        )
     # agents=False: one L per row, max_i w_i d_i
-    rows = normalised_deviation(w, V, v_star[:, None, :])
+    rows = normalised_deviation(w, V, v_star[:, None, :], nadir=nadir[:, None, :])
     assert rows.shape == (3, 2)
     torch.testing.assert_close(rows.sum(-1), out)  # sum_max = sum over agents of the rows
     # zero at the utopia
-    assert (
-        normalised_deviation(w, v_star[:, None].expand(3, 2, 2), v_star, agents=True).abs().max()
-        == 0
-    )
+    at_utopia = v_star[:, None].expand(3, 2, 2)
+    assert normalised_deviation(w, at_utopia, v_star, nadir=nadir, agents=True).abs().max() == 0
 
 
 def test_worst_objective():
     g = torch.Generator().manual_seed(3)
     w = uniform_simplex(8 * 3, 3, g).reshape(8, 3, 3)
     V = torch.randn(8, 3, 3, generator=g)
-    v_star = V.amax((0, 1))
-    j = worst_objective(w, V, v_star)
-    assert j.shape == (8,) and j.dtype == torch.long
-    terms = (w * (V - v_star).abs() / (v_star.abs() + 1e-6)).sum(-2)  # [B, K]
-    torch.testing.assert_close(terms.gather(-1, j[:, None]).squeeze(-1), terms.amax(-1))
-    # the worst objective reaches the team (max_sum) deviation
+    v_star, nadir = V.amax((0, 1)), V.amin((0, 1))
+    for normalisation, terms in (
+        ("paper", (w * (V - v_star).abs() / (v_star.abs() + 1e-6)).sum(-2)),  # [B, K]
+        ("range", (w * (v_star - V) / (v_star - nadir + 1e-6)).sum(-2)),
+    ):
+        kw = {"nadir": nadir, "normalisation": normalisation}
+        j = worst_objective(w, V, v_star, **kw)
+        assert j.shape == (8,) and j.dtype == torch.long
+        torch.testing.assert_close(terms.gather(-1, j[:, None]).squeeze(-1), terms.amax(-1))
+        # the worst objective reaches the team (max_sum) deviation
+        torch.testing.assert_close(
+            terms.amax(-1),
+            normalised_deviation(w, V, v_star, agents=True, reduction="max_sum", **kw),
+        )
+        assert worst_objective(w[:, 0], V[:, 0], v_star, agents=False, **kw).shape == (8,)
+
+
+def test_range_deviation_is_scale_and_shift_free_and_agrees_with_the_paper_at_nadir_zero():
+    """Per objective, ``(v* - V)_+ / (v* - z)``: the unit and the origin of a return do not matter.
+
+    The printed ``|V - v*| / |v*|`` changes with the origin (a collision utopia of ~0 blew it
+    up); with the nadir at 0 and values below a positive utopia both forms agree.
+    """
+    g = torch.Generator().manual_seed(4)
+    V = torch.rand(50, 3, generator=g, dtype=torch.float64) * 10  # [P, K]
+    v_star, nadir = V.amax(0), V.amin(0)
+    d = objective_deviation(V, v_star, nadir, eps=0.0)
+    assert ((d >= 0) & (d <= 1)).all()
+    a, b = torch.tensor([3.0, 0.01, 200.0], dtype=torch.float64), torch.tensor([-5.0, 7.0, -1e3])
+    moved = objective_deviation(V * a + b, v_star * a + b, nadir * a + b, eps=0.0)
+    torch.testing.assert_close(moved, d)  # affine per objective: unchanged
+    paper_moved = objective_deviation(V + b, v_star + b, normalisation="paper", eps=0.0)
+    assert not torch.allclose(paper_moved, objective_deviation(V, v_star, normalisation="paper"))
     torch.testing.assert_close(
-        terms.amax(-1), normalised_deviation(w, V, v_star, agents=True, reduction="max_sum")
+        objective_deviation(V, v_star, torch.zeros(3, dtype=torch.float64)),
+        objective_deviation(V, v_star, normalisation="paper"),
     )
-    assert worst_objective(w[:, 0], V[:, 0], v_star, agents=False).shape == (8,)
+    assert deviation_scale(v_star, nadir, eps=0.0).equal(v_star - nadir)
+    with pytest.raises(ValueError, match="needs the nadir"):
+        objective_deviation(V, v_star)
 
 
 @pytest.mark.parametrize(

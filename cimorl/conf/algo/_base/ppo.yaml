@@ -20,4 +20,7 @@ archive_capacity: 1024
 # the untrained critic's outputs can set a utopia no return reaches
 archive_source: value_target
 archive_points: 512  # per-agent value vectors inserted per batch, at most
+# the deviation from the utopia (j_max, archive, regret, advantage scales): range divides by the
+# utopia-nadir range of each objective; paper by |v*| as Eq. (8) prints it (docs/objectives.md)
+deviation: range
 rho: 0.01

@@ -1,4 +1,4 @@
-# The toy scenario of tests/apps/toy_scenario.py (found through hydra.searchpath).
+# The toy scenario of tests/toy_scenario.py (found through hydra.searchpath).
 defaults:
   - env_schema
   - _self_

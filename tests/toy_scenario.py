@@ -1,7 +1,8 @@
 """A scenario defined outside ``cimorl/``: two beacons, one objective each (the "one file" of a new env).
 
 Agents move by their action (a single integrator) in the box; objective k pays how much closer an
-agent got to beacon k this step. Its YAML is ``conf/env/toy.yaml`` beside this file.
+agent got to beacon k this step. Its YAML is ``apps/conf/env/toy.yaml``; it joins the
+face-generic env suite (``envs/test_faces.py``) with one line.
 """
 
 from __future__ import annotations

@@ -1,0 +1,97 @@
+"""Shared pieces of the plots: Agg figures, grids, colours, names, point sets."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from cimorl._utils import to_numpy
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+ArrayLike = np.ndarray | torch.Tensor | Sequence[Any]
+PathLike = str | os.PathLike[str]
+
+_DPI = 120
+
+
+def _figure(nrows: int, ncols: int, figsize: tuple[float, float]) -> tuple[Figure, np.ndarray]:
+    """A figure on its own Agg canvas and its ``[nrows, ncols]`` axes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, squeeze=False)
+
+
+def _save(fig: Figure, path: PathLike) -> Path:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, format="png", dpi=_DPI)
+    return out
+
+
+def _grid(n: int) -> tuple[int, int]:
+    """Rows and columns for ``n`` panels: one row up to 3, then 2 x 2, then 3 columns."""
+    ncols = n if n <= 3 else (2 if n == 4 else 3)
+    return -(-n // ncols), ncols
+
+
+def _colours(n: int) -> list[Any]:
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10" if n <= 10 else "viridis"]
+    return [cmap(i) if n <= 10 else cmap(i / max(n - 1, 1)) for i in range(n)]
+
+
+def _names(names: Sequence[str] | None, k: int, what: str, default: str) -> list[str]:
+    if names is None:
+        return [f"{default} {i + 1}" for i in range(k)]
+    names = list(names)
+    if len(names) != k:
+        raise ValueError(f"{what} must have {k} entries, got {len(names)}: {names}")
+    return names
+
+
+def _point_sets(
+    points: ArrayLike | Mapping[str, ArrayLike] | Sequence[ArrayLike],
+    labels: Sequence[str] | None,
+) -> tuple[list[np.ndarray], list[str] | None]:
+    """One or several ``[P, K]`` sets, and their legend labels."""
+    if isinstance(points, Mapping):
+        if labels is not None:
+            raise ValueError("pass labels or a mapping {label: points}, not both")
+        labels, raw = list(points), list(points.values())
+    elif (
+        isinstance(points, (list, tuple))
+        and len(points) > 0
+        and all(isinstance(p, (np.ndarray, torch.Tensor)) for p in points)
+    ):
+        raw = list(points)
+    else:
+        raw = [points]
+    sets = [to_numpy(f"points[{i}]", p) for i, p in enumerate(raw)]
+    for i, s in enumerate(sets):
+        if s.ndim != 2 or s.shape[1] < 2:
+            raise ValueError(
+                f"points must be [P, K] sets with K >= 2 objectives, got points[{i}] of shape "
+                f"{s.shape}"
+            )
+        if s.shape[1] != sets[0].shape[1]:
+            raise ValueError(
+                f"every set must have the same K, got shapes {[t.shape for t in sets]}"
+            )
+    if labels is not None:
+        labels = list(labels)
+        if len(labels) != len(sets):
+            raise ValueError(
+                f"labels must name each of the {len(sets)} point sets, got {len(labels)} labels"
+            )
+    return sets, labels

@@ -1,0 +1,130 @@
+"""Learning curves: losses and diagnostics, and normalised returns per objective."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from cimorl._utils import to_numpy
+from cimorl.plots._common import ArrayLike, PathLike, _figure, _grid, _names, _save
+
+__all__ = ["plot_learning_curves", "plot_objective_curves"]
+
+
+def plot_learning_curves(
+    history: Mapping[str, ArrayLike],
+    steps: ArrayLike,
+    path: PathLike,
+    *,
+    xlabel: str = "frames",
+) -> Path:
+    """One panel per metric against the training step.
+
+    A metric given as ``[T]`` is drawn as one line; one given as ``[runs, T]`` (several seeds)
+    as the mean over runs with a band of one standard deviation.
+
+    Args:
+        history: ``{metric name: [T] or [runs, T]}``, at least one metric.
+        steps: ``[T]`` x values (frames, iterations) shared by all metrics.
+        path: output PNG file.
+        xlabel: x-axis label.
+
+    Returns:
+        ``path`` as a :class:`pathlib.Path`.
+
+    Examples:
+        >>> import tempfile
+        >>> history = {"hypervolume": [1.0, 2.0, 2.5], "expected_utility": [0.1, 0.3, 0.4]}
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     plot_learning_curves(history, [0, 100, 200], f"{d}/curves.png").stat().st_size > 0
+        True
+    """
+    if not history:
+        raise ValueError("history must hold at least one metric, got an empty mapping")
+    x = to_numpy("steps", steps)
+    if x.ndim != 1:
+        raise ValueError(f"steps must have shape [T], got steps of shape {x.shape}")
+    nrows, ncols = _grid(len(history))
+    fig, axes = _figure(nrows, ncols, (4.0 * ncols, 3.0 * nrows))
+    for ax in axes.flat[len(history) :]:
+        ax.set_axis_off()
+    for ax, (name, values) in zip(axes.flat, history.items(), strict=False):
+        y = to_numpy(f"history[{name!r}]", values)
+        if y.ndim not in (1, 2) or y.shape[-1] != x.shape[0]:
+            raise ValueError(
+                f"history[{name!r}] must have shape [T={x.shape[0]}] or [runs, T={x.shape[0]}] "
+                f"like steps, got history[{name!r}] of shape {y.shape}"
+            )
+        if y.ndim == 2:
+            mean, std = y.mean(axis=0), y.std(axis=0)
+            ax.plot(x, mean, color="C0")
+            ax.fill_between(x, mean - std, mean + std, color="C0", alpha=0.25, linewidth=0)
+        else:
+            ax.plot(x, y, color="C0")
+        ax.set_title(name)
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_objective_curves(
+    frames: ArrayLike,
+    normalised: ArrayLike,
+    weights: ArrayLike,
+    path: PathLike,
+    objective_names: Sequence[str] | None = None,
+    *,
+    title: str | None = None,
+) -> Path:
+    """Per objective, the normalised evaluation return against the training frames.
+
+    One panel per objective: the mean over the evaluation weights (solid) and the return at the
+    weight that favours that objective most (dashed), with 0 (the random policy) and 1 (the
+    scenario's best) marked. A method that learns a front raises each dashed line above its
+    start; one that ignores its weight draws the two lines on top of each other.
+
+    Args:
+        frames: ``[E]`` frames of each evaluation.
+        normalised: ``[E, W, K]`` normalised returns of each evaluation and weight.
+        weights: ``[W, K]`` the evaluation weights.
+        path: output PNG file.
+        objective_names: ``K`` panel titles.
+        title: optional figure title.
+
+    Examples:
+        >>> import tempfile, numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> w = rng.dirichlet(np.ones(3), size=4)
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     out = plot_objective_curves([0, 10], rng.random((2, 4, 3)), w, f"{d}/o.png")
+        ...     out.stat().st_size > 0
+        True
+    """
+    x = to_numpy("frames", frames)
+    y = to_numpy("normalised", normalised)
+    w = to_numpy("weights", weights)
+    if y.ndim != 3 or y.shape[0] != x.shape[0] or w.shape != y.shape[1:]:
+        raise ValueError(
+            f"normalised must be [E={x.shape[0]}, W, K] with weights [W, K], got normalised of "
+            f"shape {y.shape} and weights of shape {w.shape}"
+        )
+    k = y.shape[-1]
+    names = _names(objective_names, k, "objective_names", "objective")
+    nrows, ncols = _grid(k)
+    fig, axes = _figure(nrows, ncols, (3.6 * ncols, 2.8 * nrows))
+    for ax in axes.flat[k:]:
+        ax.set_axis_off()
+    favoured = w.argmax(0)  # [K]: the weight that favours each objective most
+    for i, ax in zip(range(k), axes.flat, strict=False):
+        ax.axhline(0.0, color="grey", linewidth=0.8, linestyle=":")
+        ax.axhline(1.0, color="grey", linewidth=0.8, linestyle=":")
+        ax.plot(x, y[:, :, i].mean(1), color="C0", label="mean over weights")
+        ax.plot(x, y[:, favoured[i], i], color="C1", linestyle="--", label="weight favouring it")
+        ax.set_title(names[i])
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+    axes.flat[0].set_ylabel("normalised return (0 random, 1 best)")
+    axes.flat[0].legend(fontsize="small")
+    if title is not None:
+        fig.suptitle(title)
+    return _save(fig, path)
