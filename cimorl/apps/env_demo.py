@@ -10,15 +10,17 @@ import argparse
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 from cimorl.envs.resource import ResourceAssignmentEnv
 
 log = logging.getLogger(__name__)
 
 
-def greedy_action(state, home: torch.Tensor) -> torch.Tensor:
+def greedy_action(state: TensorDictBase, home: torch.Tensor) -> torch.Tensor:
     """Position references [*B, N, dim]: the nearest consumer still owed something carried, or home."""
     pos, ds = state["pos"], state["consumer_pos"]  # [*B, N, d], [*B, K, d]
     match = ((state["supply"].unsqueeze(-2) > 0) & (state["demand"].unsqueeze(-3) > 0)).any(-1)
@@ -43,12 +45,14 @@ def throughput(num_envs: int, steps: int) -> float:
     return steps * num_envs * env.scenario.group_size / (time.perf_counter() - start)
 
 
-def plot_episode(path: Path, seed: int = 0) -> dict[str, float]:
-    """Run one greedy episode and draw the agents' trajectories and the consumers; return totals."""
-    import matplotlib
+def plot_episode(path: Path, seed: int = 0) -> dict[str, Any]:
+    """Run one greedy episode and draw it (:func:`cimorl.plots.plot_trajectories`); return totals.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The consumers are drawn from the scenario (``Scenario.regions``, labelled ``consumer 1`` ..
+    ``consumer K``), and the totals name the objectives as the scenario does
+    (``Scenario.objective_names``).
+    """
+    from cimorl.plots import plot_trajectories
 
     env = ResourceAssignmentEnv(num_envs=1, seed=seed)
     td = env.reset()
@@ -60,27 +64,23 @@ def plot_episode(path: Path, seed: int = 0) -> dict[str, float]:
         td = env.step(td)["next"]
         positions.append(env.state["pos"][0].clone())
         returns = returns + td["agents", "reward"][0].sum(0)
-    traj = torch.stack(positions).numpy()  # [T, N, d]
     state = env.state[0]
-    fig, ax = plt.subplots(figsize=(5, 5))
-    radius = env.scenario.config.consumer_radius
-    for k, c in enumerate(state["consumer_pos"].numpy()):
-        ax.add_patch(plt.Circle(c[:2], radius, color="tab:red", alpha=0.25))
-        ax.annotate(f"consumer {k}", c[:2], ha="center", fontsize=8)
-    for i in range(traj.shape[1]):
-        (line,) = ax.plot(traj[:, i, 0], traj[:, i, 1], lw=1.2, label=f"agent {i}")
-        ax.plot(*traj[0, i, :2], "o", color=line.get_color())
-        ax.plot(*traj[-1, i, :2], "s", color=line.get_color())
-    ax.set(xlim=(-1, 1), ylim=(-1, 1), aspect="equal", title="one greedy episode (o start, s end)")
-    ax.legend(fontsize=7, loc="lower left")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    plot_trajectories(
+        torch.stack(positions),  # [T + 1, N, dim]
+        path,
+        env.scenario.regions(state),
+        title=f"greedy heuristic on resource: one episode (seed {seed})",
+    )
     delivered = start_demand - state["demand"].sum().item()
-    return {"steps": len(positions) - 1, "units_delivered": delivered, "return": returns.tolist()}
+    return {
+        "steps": len(positions) - 1,
+        "units_delivered": delivered,
+        "objectives": list(env.scenario.objective_names),
+        "return": returns.tolist(),
+    }
 
 
-def run(argv: list[str] | None = None) -> dict:
+def run(argv: list[str] | None = None) -> dict[str, Any]:
     """Parse ``argv``, measure, draw; return the figures (``main`` is the console entry)."""
     parser = argparse.ArgumentParser(description="cimorl env demo: throughput and one episode")
     parser.add_argument("--out", type=Path, default=Path("outputs/env_demo"))
@@ -94,10 +94,13 @@ def run(argv: list[str] | None = None) -> dict:
     png = args.out / "episode.png"
     summary = plot_episode(png, args.seed)
     log.info(
-        "one greedy episode: %d steps, %d units delivered, return per objective %s",
+        "one greedy episode: %d steps, %d units delivered, return per objective: %s",
         summary["steps"],
         summary["units_delivered"],
-        [round(r, 2) for r in summary["return"]],
+        ", ".join(
+            f"{name} {value:.2f}"
+            for name, value in zip(summary["objectives"], summary["return"], strict=True)
+        ),
     )
     log.info("trajectories written to %s", png)
     return {"agent_steps_per_s": rate, "png": str(png), **summary}

@@ -1,7 +1,10 @@
 """Evaluation plots: Pareto fronts, learning curves, normalised returns, weights, trajectories.
 
 Every function takes its data as numpy arrays, torch tensors or nested lists, writes one PNG to
-``path`` (parent folders are created) and returns the path as a :class:`pathlib.Path`.
+``path`` (parent folders are created) and returns the path as a :class:`pathlib.Path`; with
+``return_figure=True`` it returns ``(path, figure)``, the matplotlib figure to inspect (tests do).
+Objectives are named by the caller, ideally with the scenario's ``Scenario.objective_names``, and
+the trajectory plot takes ``Scenario.regions(state)`` as it is.
 
 Matplotlib is imported inside the functions, and each figure is drawn on its own Agg canvas
 (``matplotlib.figure.Figure`` + ``FigureCanvasAgg``), never through ``pyplot``: nothing changes

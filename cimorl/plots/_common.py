@@ -1,8 +1,9 @@
-"""Shared pieces of the plots: Agg figures, grids, colours, names, point sets."""
+"""Shared pieces of the plots: Agg figures, grids, colours, names, titles, point sets."""
 
 from __future__ import annotations
 
 import os
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -19,23 +20,42 @@ ArrayLike = np.ndarray | torch.Tensor | Sequence[Any]
 PathLike = str | os.PathLike[str]
 
 _DPI = 120
+#: average width of one character, as a fraction of the font size (DejaVu Sans, mixed text)
+_CHAR_WIDTH = 0.6
 
 
-def _figure(nrows: int, ncols: int, figsize: tuple[float, float]) -> tuple[Figure, np.ndarray]:
+def _figure(
+    nrows: int,
+    ncols: int,
+    figsize: tuple[float, float],
+    *,
+    sharex: bool | str = False,
+    sharey: bool | str = False,
+) -> tuple[Figure, np.ndarray]:
     """A figure on its own Agg canvas and its ``[nrows, ncols]`` axes."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize, layout="constrained")
     FigureCanvasAgg(fig)
-    return fig, fig.subplots(nrows, ncols, squeeze=False)
+    return fig, fig.subplots(nrows, ncols, squeeze=False, sharex=sharex, sharey=sharey)
 
 
-def _save(fig: Figure, path: PathLike) -> Path:
+def _save(fig: Figure, path: PathLike, return_figure: bool = False) -> Path | tuple[Path, Figure]:
+    """Write ``fig`` to ``path`` as a PNG; return the path (and the figure if asked)."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
+    # one layout pass ahead: constrained layout settles fixed-aspect axes (the trajectories)
+    # beside an outside legend only on its second pass
+    fig.draw_without_rendering()
     fig.savefig(out, format="png", dpi=_DPI)
-    return out
+    return (out, fig) if return_figure else out
+
+
+def _wrap(text: str, width_in: float, fontsize: float = 12.0) -> str:
+    """``text`` wrapped into lines that fit ``width_in`` inches at ``fontsize`` points."""
+    chars = max(int(width_in * 72.0 / (_CHAR_WIDTH * fontsize)), 8)
+    return "\n".join(textwrap.wrap(text, chars)) or text
 
 
 def _grid(n: int) -> tuple[int, int]:
@@ -58,6 +78,15 @@ def _names(names: Sequence[str] | None, k: int, what: str, default: str) -> list
     if len(names) != k:
         raise ValueError(f"{what} must have {k} entries, got {len(names)}: {names}")
     return names
+
+
+def _groups(groups: ArrayLike, n: int) -> tuple[np.ndarray, list[Any]]:
+    """``[N]`` group codes ``0 .. G - 1`` and the ``G`` group values they stand for."""
+    g = np.asarray(groups.detach().cpu() if isinstance(groups, torch.Tensor) else groups)
+    if g.shape != (n,):
+        raise ValueError(f"groups must have shape [N={n}], got groups of shape {g.shape}")
+    values, codes = np.unique(g, return_inverse=True)
+    return codes.reshape(n), [v.item() if hasattr(v, "item") else v for v in values]
 
 
 def _point_sets(

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cimorl._utils import to_numpy
-from cimorl.plots._common import ArrayLike, PathLike, _figure, _grid, _names, _save
+from cimorl.plots._common import ArrayLike, PathLike, _figure, _grid, _names, _save, _wrap
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["plot_learning_curves", "plot_objective_curves"]
 
@@ -17,7 +21,10 @@ def plot_learning_curves(
     path: PathLike,
     *,
     xlabel: str = "frames",
-) -> Path:
+    labels: Mapping[str, str] | None = None,
+    title: str | None = None,
+    return_figure: bool = False,
+) -> Path | tuple[Path, Figure]:
     """One panel per metric against the training step.
 
     A metric given as ``[T]`` is drawn as one line; one given as ``[runs, T]`` (several seeds)
@@ -28,9 +35,14 @@ def plot_learning_curves(
         steps: ``[T]`` x values (frames, iterations) shared by all metrics.
         path: output PNG file.
         xlabel: x-axis label.
+        labels: panel title of some metrics, ``{key: title}`` (e.g. ``{"return_obj0": "return:
+            consumer 1"}``); the other panels are titled by their key. Every key must be in
+            ``history``.
+        title: optional figure title.
+        return_figure: also return the matplotlib figure (to inspect it).
 
     Returns:
-        ``path`` as a :class:`pathlib.Path`.
+        ``path`` as a :class:`pathlib.Path`, or ``(path, figure)`` with ``return_figure=True``.
 
     Examples:
         >>> import tempfile
@@ -38,9 +50,21 @@ def plot_learning_curves(
         >>> with tempfile.TemporaryDirectory() as d:
         ...     plot_learning_curves(history, [0, 100, 200], f"{d}/curves.png").stat().st_size > 0
         True
+        >>> names = {"hypervolume": "hypervolume (normalised)"}
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _, fig = plot_learning_curves(
+        ...         history, [0, 100, 200], f"{d}/c.png", labels=names, return_figure=True)
+        ...     [ax.get_title() for ax in fig.axes]
+        ['hypervolume (normalised)', 'expected_utility']
     """
     if not history:
         raise ValueError("history must hold at least one metric, got an empty mapping")
+    labels = dict(labels or {})
+    unknown = sorted(set(labels) - set(history))
+    if unknown:
+        raise ValueError(
+            f"labels name metrics that are not in history: {unknown} (history has {list(history)})"
+        )
     x = to_numpy("steps", steps)
     if x.ndim != 1:
         raise ValueError(f"steps must have shape [T], got steps of shape {x.shape}")
@@ -61,10 +85,12 @@ def plot_learning_curves(
             ax.fill_between(x, mean - std, mean + std, color="C0", alpha=0.25, linewidth=0)
         else:
             ax.plot(x, y, color="C0")
-        ax.set_title(name)
+        ax.set_title(_wrap(labels.get(name, name), 3.6, 11.0), fontsize=11.0)
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
-    return _save(fig, path)
+    if title is not None:
+        fig.suptitle(_wrap(title, 4.0 * ncols))
+    return _save(fig, path, return_figure)
 
 
 def plot_objective_curves(
@@ -75,7 +101,8 @@ def plot_objective_curves(
     objective_names: Sequence[str] | None = None,
     *,
     title: str | None = None,
-) -> Path:
+    return_figure: bool = False,
+) -> Path | tuple[Path, Figure]:
     """Per objective, the normalised evaluation return against the training frames.
 
     One panel per objective: the mean over the evaluation weights (solid) and the return at the
@@ -90,6 +117,10 @@ def plot_objective_curves(
         path: output PNG file.
         objective_names: ``K`` panel titles.
         title: optional figure title.
+        return_figure: also return the matplotlib figure (to inspect it).
+
+    Returns:
+        ``path`` as a :class:`pathlib.Path`, or ``(path, figure)`` with ``return_figure=True``.
 
     Examples:
         >>> import tempfile, numpy as np
@@ -126,5 +157,5 @@ def plot_objective_curves(
     axes.flat[0].set_ylabel("normalised return (0 random, 1 best)")
     axes.flat[0].legend(fontsize="small")
     if title is not None:
-        fig.suptitle(title)
-    return _save(fig, path)
+        fig.suptitle(_wrap(title, 3.6 * ncols))
+    return _save(fig, path, return_figure)

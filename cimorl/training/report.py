@@ -125,9 +125,16 @@ def plot_run(
     if state.history:
         steps = [r["frames"] for r in state.history]
         keys = [k for k in state.history[0] if k.startswith(("loss_", "return_obj"))]
+        labels = {
+            k: f"return: {names[int(k.removeprefix('return_obj'))]}"
+            for k in keys
+            if k.startswith("return_obj") and int(k.removeprefix("return_obj")) < len(names)
+        }
         files["learning_curves"] = plot_learning_curves(
             {k: [r[k] for r in state.history] for k in keys},
             steps,
             out / "learning_curves.png",
+            labels=labels,
+            title=title,
         )
     return files
