@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import InitTracker
 from torchrl.objectives import LossModule
 
+from cimorl.algorithms.config import check_choice, check_range
 from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig
 from cimorl.algorithms.registry import register
 from cimorl.modules import CIMORLModules
@@ -27,6 +28,13 @@ class CIMORLConfig(PPOConfig):
     weights_coeff: float = MISSING  # weight of loss_weights
     regret_coeff: float = MISSING  # weight of the regret inside loss_weights
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_choice("algo.weight_mode", self.weight_mode, ("full", "no_sync", "no_clust"))
+        check_range("algo.weights_coeff", self.weights_coeff, 0.0)
+        check_range("algo.regret_coeff", self.regret_coeff, 0.0)
+        check_choice("algo.regret_kind", self.regret_kind, ("selection", "paper"))
 
 
 @register("cimorl", CIMORLConfig)

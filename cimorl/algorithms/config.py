@@ -2,12 +2,38 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 from omegaconf import MISSING
 
-__all__ = ["AlgorithmConfig", "ModelConfig"]
+__all__ = ["AlgorithmConfig", "ModelConfig", "check_choice", "check_range"]
+
+
+def check_range(
+    name: str,
+    value: float,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+) -> None:
+    """A ``ValueError`` naming ``name`` unless ``low (<|<=) value <= high`` and ``value`` is finite."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    too_low = low is not None and (value <= low if low_open else value < low)
+    if too_low or (high is not None and value > high):
+        lo = "-inf" if low is None else f"{low}"
+        hi = "inf" if high is None else f"{high}"
+        interval = f"{'(' if low_open else '['}{lo}, {hi}]"
+        raise ValueError(f"{name} must lie in {interval}, got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> None:
+    """A ``ValueError`` naming ``name`` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
 
 
 @dataclass
@@ -21,6 +47,12 @@ class AlgorithmConfig:
     num_eval_weights: int = MISSING  # |w*| (the paper: 500)
     rho: float = MISSING  # augmented Tchebycheff rho of the expected utility
 
+    def __post_init__(self) -> None:
+        check_range("algo.gamma", self.gamma, 0.0, 1.0, low_open=True)
+        check_range("algo.frames_per_batch", self.frames_per_batch, 1)
+        check_range("algo.num_eval_weights", self.num_eval_weights, 1)
+        check_range("algo.rho", self.rho, 0.0)
+
 
 @dataclass
 class ModelConfig:
@@ -30,4 +62,12 @@ class ModelConfig:
     hidden: list[int] = MISSING
     normalisation: str = MISSING  # minmax | softmax
     share_parameters: bool = MISSING  # groups with the same specs share networks (self-play)
+    conditioning: str = MISSING  # how the actor takes its weights: concat | scale
     weights: dict[str, Any] = field(default_factory=dict)  # OpinionDynamicsWeights kwargs
+
+    def __post_init__(self) -> None:
+        check_range("model.features", self.features, 1)
+        for size in self.hidden:
+            check_range("model.hidden", size, 1)
+        check_choice("model.normalisation", self.normalisation, ("minmax", "softmax"))
+        check_choice("model.conditioning", self.conditioning, ("concat", "scale"))

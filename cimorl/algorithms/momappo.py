@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.objectives import LossModule
 
 from cimorl._utils import derived_seed
+from cimorl.algorithms.config import check_range
 from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig
 from cimorl.algorithms.registry import register
 from cimorl.envs import EpisodeWeights
@@ -36,6 +37,10 @@ class MOMAPPOConfig(PPOConfig):
     """MOMAPPO's options on top of the PPO family's."""
 
     num_policy_weights: int = MISSING  # size of the fixed weight set
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_range("algo.num_policy_weights", self.num_policy_weights, 1)
 
 
 @register("momappo", MOMAPPOConfig)

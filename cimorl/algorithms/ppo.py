@@ -23,8 +23,9 @@ from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 
+from cimorl._utils import scenario_of
 from cimorl.algorithms.base import Algorithm
-from cimorl.algorithms.config import AlgorithmConfig, ModelConfig
+from cimorl.algorithms.config import AlgorithmConfig, ModelConfig, check_choice, check_range
 from cimorl.algorithms.registry import to_config
 from cimorl.errors import ConfigError
 from cimorl.modules import CIMORLModules, make_modules
@@ -62,6 +63,25 @@ class PPOConfig(AlgorithmConfig):
     archive_source: str = MISSING  # value_target (GAE targets) | value (critic outputs)
     archive_points: int = MISSING  # per-agent value vectors inserted per batch, at most
     deviation: str = MISSING  # range (utopia-nadir) | paper (Eq. (8)'s |v*|)
+    deviation_floor: float = MISSING  # smallest range, as a fraction of the value scale
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_range("algo.lmbda", self.lmbda, 0.0, 1.0)
+        check_range("algo.minibatch_size", self.minibatch_size, 1)
+        check_range("algo.epochs", self.epochs, 1)
+        check_range("algo.lr", self.lr, 0.0, low_open=True)
+        check_range("algo.lr_final_fraction", self.lr_final_fraction, 0.0, 1.0, low_open=True)
+        check_range("algo.max_grad_norm", self.max_grad_norm, 0.0, low_open=True)
+        check_range("algo.clip_epsilon", self.clip_epsilon, 0.0, low_open=True)
+        for name in ("entropy_coeff", "critic_coeff", "expert_coeff"):
+            check_range(f"algo.{name}", getattr(self, name), 0.0)
+        check_choice("algo.loss_critic_type", self.loss_critic_type, ("l2", "l1", "smooth_l1"))
+        check_choice("algo.archive_source", self.archive_source, ("value", "value_target"))
+        check_range("algo.archive_points", self.archive_points, 1)
+        check_range("algo.archive_capacity", self.archive_capacity, 1)
+        check_choice("algo.deviation", self.deviation, ("range", "paper"))
+        check_range("algo.deviation_floor", self.deviation_floor, 0.0)
 
 
 class PPOAlgorithm(Algorithm):
@@ -109,6 +129,7 @@ class PPOAlgorithm(Algorithm):
             mode=self.weight_mode,
             weights_kwargs=dict(model.weights),
             share_parameters=model.share_parameters,
+            conditioning=model.conditioning,
         )
         k = {m.num_objectives for m in self.modules.values()}
         if len(k) != 1:
@@ -119,6 +140,7 @@ class PPOAlgorithm(Algorithm):
             num_weights=c.num_eval_weights,
             seed=seed if weights_seed is None else weights_seed,
             normalisation=c.deviation,
+            range_floor=self.range_floor(env),
         )
         self.losses: dict[str, LossModule] = {}
         for group, m in self.modules.items():
@@ -138,6 +160,20 @@ class PPOAlgorithm(Algorithm):
             end_factor=c.lr_final_fraction,
             total_iters=self.total_iterations,
         )
+
+    def range_floor(self, env: EnvBase) -> torch.Tensor | None:
+        """``deviation_floor`` x each objective's value scale, ``(r_max - r_min) / (1 - gamma)``.
+
+        The scale comes from the scenario's per-step reward bounds; envs without finite bounds get
+        no floor.
+        """
+        scenario = scenario_of(env)
+        if scenario is None:
+            return None
+        low, high = (torch.tensor(b, dtype=torch.float64) for b in scenario.reward_bounds())
+        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+            return None
+        return (self.config.deviation_floor * (high - low) / (1.0 - self.config.gamma)).float()
 
     # ------------------------------------------------------------------ variant hooks
     @abc.abstractmethod

@@ -90,6 +90,8 @@ def to_config(config_cls: type, config: Any) -> Any:
     )
     try:
         merged = OmegaConf.merge(OmegaConf.structured(config_cls), data)
-        return OmegaConf.to_object(merged)
+        return OmegaConf.to_object(merged)  # runs the dataclass's own checks (__post_init__)
     except OmegaConfBaseException as err:
         raise ConfigError(f"{config_cls.__name__}: {err}".split("\n    full_key")[0]) from None
+    except ValueError as err:
+        raise ConfigError(str(err)) from None

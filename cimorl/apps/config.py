@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from importlib import resources
+
 from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
 
 from cimorl.algorithms import registered
 from cimorl.training.config import (
@@ -14,24 +17,47 @@ from cimorl.training.config import (
     TrainConfig,
 )
 
-__all__ = ["register_configs"]
+__all__ = ["SCHEMA_GROUP", "help_groups", "register_configs"]
+
+#: the hidden config group of the dataclass schemas
+SCHEMA_GROUP = "_schema"
 
 
 def register_configs() -> None:
     """Store the schemas so that Hydra validates every group option against them.
 
-    ``algo/<name>_schema`` is the config dataclass of each registered algorithm; an algorithm's
-    YAML starts its defaults list with it.
+    They live in the hidden group ``_schema`` (``_schema/env``, ``_schema/algo/<name>`` for each
+    registered algorithm, ...), which a YAML names first in its defaults list
+    (``- /_schema/env@_here_``); being no option of ``env``, ``algo``, ... they are never offered
+    as choices (``--help`` lists the real options only, :func:`help_groups`).
     """
     cs = ConfigStore.instance()
-    cs.store(name="train_schema", node=TrainConfig)
-    cs.store(name="eval_schema", node=EvalConfig)
+    cs.store(group=SCHEMA_GROUP, name="train", node=TrainConfig)
+    cs.store(group=SCHEMA_GROUP, name="eval", node=EvalConfig)
     for group, node in (
         ("env", EnvConfig),
         ("model", ModelConfig),
         ("logger", LoggerConfig),
         ("experiment", ExperimentConfig),
     ):
-        cs.store(group=group, name=f"{group}_schema", node=node)
+        cs.store(group=SCHEMA_GROUP, name=group, node=node)
     for name, entry in registered().items():
-        cs.store(group="algo", name=f"{name}_schema", node=entry.config_cls)
+        cs.store(group=f"{SCHEMA_GROUP}/algo", name=name, node=entry.config_cls)
+    if not OmegaConf.has_resolver("cimorl_groups"):
+        OmegaConf.register_new_resolver("cimorl_groups", help_groups)
+
+
+def help_groups() -> str:
+    """The config groups and their options, as ``--help`` lists them (hidden groups left out)."""
+    conf = resources.files("cimorl.conf")
+    lines = []
+    for group in sorted(
+        p.name for p in conf.iterdir() if p.is_dir() and not p.name.startswith("_")
+    ):
+        options = sorted(
+            f.name.removesuffix(".yaml")
+            for f in conf.joinpath(group).iterdir()
+            if f.name.endswith(".yaml")
+        )
+        lines.append(f"{group}: {', '.join(options)}")
+    return "\n".join(lines)

@@ -12,14 +12,15 @@ the normalised units: 0 is the random policy). The output dir gets ``metrics.jso
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from cimorl.apps._errors import EXIT_CONFIG, creatable_run_dir, one_paragraph_errors
 from cimorl.apps.config import register_configs
-from cimorl.errors import ConfigError
 from cimorl.training import evaluate_checkpoint
 
 __all__ = ["main"]
@@ -30,19 +31,20 @@ log = logging.getLogger(__name__)
 @hydra.main(version_base="1.3", config_path="pkg://cimorl.conf", config_name="eval")
 def _app(cfg: DictConfig) -> None:
     out = Path(HydraConfig.get().runtime.output_dir)
-    overrides = {
-        name: cfg[key]
-        for key, name in (("eval_weights", "eval_weights"), ("seed", "eval_seed"))
-        if cfg[key] is not None
-    }
-    if cfg.device is not None:
-        overrides["device"] = cfg.device
-    ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
-    try:
+    with one_paragraph_errors(log, "cimorl-eval"):
+        overrides = {
+            name: cfg[key]
+            for key, name in (
+                ("eval_weights", "eval_weights"),
+                ("seed", "eval_seed"),
+                ("actions", "eval_actions"),
+            )
+            if cfg[key] is not None
+        }
+        if cfg.device is not None:
+            overrides["device"] = cfg.device
+        ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
         r = evaluate_checkpoint(cfg.checkpoint, out, ref_point=ref, **overrides)
-    except ConfigError as err:
-        log.error("cimorl-eval: %s", err)
-        raise SystemExit(2) from None
     lines = [
         f"cimorl-eval {r['algo']} on {r['env']} ({r['frames']} frames, "
         f"{len(r['returns'])} weights, seed {r['eval_seed']})"
@@ -60,6 +62,10 @@ def _app(cfg: DictConfig) -> None:
 def main() -> None:
     """Console entry: ``cimorl-eval checkpoint=PATH [out=DIR] [eval_weights=N] [seed=S]``."""
     register_configs()
+    problem = creatable_run_dir("eval", sys.argv[1:])
+    if problem is not None:
+        log.error("cimorl-eval: %s: choose another out=", problem)
+        raise SystemExit(EXIT_CONFIG)
     _app()
 
 

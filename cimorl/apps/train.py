@@ -9,14 +9,15 @@ sweep with ``--multirun seed=0,1 algo=cimorl,momappo``. The run directory gets `
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from cimorl.apps._errors import EXIT_CONFIG, creatable_run_dir, one_paragraph_errors
 from cimorl.apps.config import register_configs
-from cimorl.errors import ConfigError
 from cimorl.training import train
 
 __all__ = ["main"]
@@ -39,11 +40,8 @@ def _summary_text(summary: dict, out: Path) -> str:
 @hydra.main(version_base="1.3", config_path="pkg://cimorl.conf", config_name="config")
 def _app(cfg: DictConfig) -> None:
     out = Path(HydraConfig.get().runtime.output_dir)
-    try:
+    with one_paragraph_errors(log, "cimorl-train"):
         summary = train(cfg, out)
-    except ConfigError as err:
-        log.error("configuration error: %s", err)
-        raise SystemExit(2) from None
     if "final" in summary:
         print(_summary_text(summary, out))
 
@@ -51,6 +49,10 @@ def _app(cfg: DictConfig) -> None:
 def main() -> None:
     """Console entry: ``cimorl-train [overrides]`` (a Hydra app over ``cimorl/conf``)."""
     register_configs()
+    problem = creatable_run_dir("config", sys.argv[1:])
+    if problem is not None:
+        log.error("cimorl-train: %s: choose another hydra.run.dir", problem)
+        raise SystemExit(EXIT_CONFIG)
     _app()
 
 

@@ -20,7 +20,12 @@ __all__ = ["VectorValueHead", "WeightConditionedHead", "make_actor", "make_criti
 class WeightConditionedHead(nn.Module):
     """Gaussian parameters from objective features and weights: ``[f_1..f_K, w] -> MLP -> (μ, σ)``.
 
-    ``μ = bound * tanh(·)`` stays inside the action box; ``σ = softplus(·) + min_scale``.
+    ``μ = bound * tanh(·)`` stays inside the action box; ``σ = softplus(·) + min_scale``. How the
+    weights enter (the Appendix: the policy "integrates the sampled weight vector w with the
+    extracted objective features"): ``conditioning="concat"`` appends ``w`` to the features;
+    ``"scale"`` also multiplies each objective's features by ``K w_k`` (1 at uniform weights), so
+    that a weight on objective ``k`` selects what the policy sees of it and the policy cannot
+    ignore its weight.
 
     Args:
         num_objectives: K.
@@ -30,6 +35,7 @@ class WeightConditionedHead(nn.Module):
         min_scale: floor of the standard deviation.
         bound: half-width of the action box the mean is squashed into.
         init_scale: standard deviation at initialisation.
+        conditioning: ``"concat"`` or ``"scale"`` (see above).
     """
 
     def __init__(
@@ -41,10 +47,14 @@ class WeightConditionedHead(nn.Module):
         min_scale: float = 1e-3,
         bound: float = 1.0,
         init_scale: float = 0.5,
+        conditioning: str = "concat",
     ) -> None:
         super().__init__()
         if init_scale <= min_scale:
             raise ValueError(f"init_scale ({init_scale}) must exceed min_scale ({min_scale})")
+        if conditioning not in ("concat", "scale"):
+            raise ValueError(f"conditioning must be 'concat' or 'scale', got {conditioning!r}")
+        self.conditioning = conditioning
         self.num_objectives, self.features = num_objectives, features
         self.net = mlp(num_objectives * features + num_objectives, 2 * action_dim, hidden)
         self.min_scale, self.bound = min_scale, bound
@@ -66,6 +76,8 @@ class WeightConditionedHead(nn.Module):
             raise ValueError(
                 f"weights must be [*B, N, {self.num_objectives}], got {list(weights.shape)}"
             )
+        if self.conditioning == "scale":  # [*B, N, K, F] * [*B, N, K, 1]
+            features = features * (self.num_objectives * weights).unsqueeze(-1)
         out = self.net(torch.cat([features.flatten(-2), weights], -1))
         loc, scale = out.chunk(2, -1)
         return self.bound * torch.tanh(loc), F.softplus(scale) + self.min_scale

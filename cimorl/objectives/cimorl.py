@@ -319,7 +319,7 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             advantage = advantage * mask.unsqueeze(-1)
         a = self.archive
         utopia = self._utopia().to(value.dtype)
-        nadir = a.nadir.to(value.dtype)
+        nadir = a.deviation_nadir().to(value.dtype)  # with the archive's range floor
         j_max = worst_objective(
             weights, value, utopia, nadir=nadir, normalisation=a.normalisation, eps=a.eps
         )  # [*B]

@@ -98,6 +98,10 @@ class ParetoArchive(nn.Module):
         eps: the ``epsilon`` of the normalised deviation.
         normalisation: ``"range"`` (default) or ``"paper"`` (Eq. (8) as printed), see
             :func:`~cimorl.objectives.deviation_scale`.
+        range_floor: ``[K]`` (or a scalar) smallest utopia-nadir range a ``"range"`` deviation
+            divides by: an objective whose values barely vary (connectivity that is never
+            broken: range ~0.03 of critic noise) would otherwise turn noise into deviations
+            of ~1 and hold ``j_max``. Default 0 (no floor).
         dtype: floating dtype of the stored values.
         device: device of the buffers.
 
@@ -135,6 +139,7 @@ class ParetoArchive(nn.Module):
         weights: torch.Tensor | None = None,
         eps: float = 1e-6,
         normalisation: DeviationNormalisation = "range",
+        range_floor: torch.Tensor | float | None = None,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
@@ -179,6 +184,13 @@ class ParetoArchive(nn.Module):
         self.register_buffer("num_evicted", torch.zeros((), **long))
         self.register_buffer("utopia", torch.full((k,), float("-inf"), dtype=dtype, device=device))
         self.register_buffer("nadir", torch.full((k,), float("inf"), dtype=dtype, device=device))
+        floor = torch.zeros(k) if range_floor is None else torch.as_tensor(range_floor).float()
+        if floor.shape not in ((), (k,)):
+            raise ValueError(f"range_floor must be a scalar or [{k}], got {list(floor.shape)}")
+        floor = floor.expand(k)
+        if not (torch.isfinite(floor).all() and (floor >= 0).all()):
+            raise ValueError(f"range_floor must be finite and >= 0, got {floor.tolist()}")
+        self.register_buffer("range_floor", floor.to(dtype=dtype, device=device).clone())
         self.register_buffer("weights", weights.detach().to(dtype=dtype, device=device).clone())
 
     # ------------------------------------------------------------------ state
@@ -281,11 +293,16 @@ class ParetoArchive(nn.Module):
         return self.utopia
 
     # ---------------------------------------------------------------- queries
+    def deviation_nadir(self, nadir: torch.Tensor | None = None) -> torch.Tensor:
+        """``[K]``: the nadir the deviations divide by, lowered so that ``v* - z >= range_floor``."""
+        nadir = self.nadir if nadir is None else nadir
+        return torch.minimum(nadir, self.utopia - self.range_floor)
+
     def scale(self) -> torch.Tensor:
         """``[K]``: each objective's deviation denominator (:func:`deviation_scale`), e.g. to scale
         advantages the way the deviations are scaled."""
         return deviation_scale(
-            self.utopia, self.nadir, normalisation=self.normalisation, eps=self.eps
+            self.utopia, self.deviation_nadir(), normalisation=self.normalisation, eps=self.eps
         )
 
     def _deviation(
@@ -296,13 +313,10 @@ class ParetoArchive(nn.Module):
         nadir: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``L_w(V)`` of one vector per row, with the archive's bounds and normalisation."""
+        utopia = self.utopia if utopia is None else utopia
+        nadir = torch.minimum(self.nadir if nadir is None else nadir, utopia - self.range_floor)
         return normalised_deviation(
-            weights,
-            values,
-            self.utopia if utopia is None else utopia,
-            nadir=self.nadir if nadir is None else nadir,
-            normalisation=self.normalisation,
-            eps=self.eps,
+            weights, values, utopia, nadir=nadir, normalisation=self.normalisation, eps=self.eps
         )
 
     def deviation_matrix(self, weights: torch.Tensor | None = None) -> torch.Tensor:

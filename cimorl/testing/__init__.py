@@ -48,13 +48,25 @@ class ChaseParallelEnv(ParallelEnv):
     Each agent moves by its action in [-1, 1] x ``speed`` and observes ``[position, target]``.
     With ``num_objectives=2`` (MOMAland style) the reward is ``[-distance to target, -|action|]``
     with ``reward_space``/``reward_spaces``; with ``num_objectives=None`` it is a plain scalar
-    PettingZoo env (no ``reward_space``). The episode lasts ``max_steps``.
+    PettingZoo env (no ``reward_space``). The episode lasts ``max_steps``; with
+    ``crash_probability`` every live agent crashes at each step with that probability (it is
+    terminated and leaves ``agents``, as CrazyRL's drones do), so episodes end early, at random
+    steps, when every agent has crashed.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "chase_v0"}
 
-    def __init__(self, n_agents: int = 3, num_objectives: int | None = 2, max_steps: int = 20):
+    def __init__(
+        self,
+        n_agents: int = 3,
+        num_objectives: int | None = 2,
+        max_steps: int = 20,
+        crash_probability: float = 0.0,
+    ):
         super().__init__()
+        if not 0.0 <= crash_probability <= 1.0:
+            raise ValueError(f"crash_probability must lie in [0, 1], got {crash_probability}")
+        self.crash_probability = crash_probability
         self.possible_agents = [f"chaser_{i}" for i in range(n_agents)]
         self.agents: list[str] = []
         self.num_objectives = num_objectives
@@ -84,9 +96,10 @@ class ChaseParallelEnv(ParallelEnv):
 
     def step(self, actions: dict[str, np.ndarray]):
         self._t += 1
+        live = [self.possible_agents.index(a) for a in self.agents]
         act = np.array([np.clip(actions[a], -1, 1)[0] for a in self.agents], np.float32)
-        self._pos = self._pos + 0.1 * act
-        dist = np.abs(self._pos - self._target)
+        self._pos[live] = self._pos[live] + 0.1 * act
+        dist = np.abs(self._pos[live] - self._target)
         if self.num_objectives is None:
             rewards = {a: float(-dist[i]) for i, a in enumerate(self.agents)}
         else:
@@ -94,17 +107,18 @@ class ChaseParallelEnv(ParallelEnv):
             vec[:, 0] = -dist
             vec[:, 1:] = -np.abs(act)[:, None]
             rewards = {a: vec[i] for i, a in enumerate(self.agents)}
-        done = self._t >= self.max_steps
-        obs = self._obs()
-        trunc = {a: done for a in self.agents}
-        term = {a: False for a in self.agents}
+        crashed = self._rng.random(len(self.agents)) < self.crash_probability
+        truncated = self._t >= self.max_steps
+        obs = self._obs(self.agents)
+        term = {a: bool(c) for a, c in zip(self.agents, crashed, strict=True)}
+        trunc = {a: truncated for a in self.agents}
         infos = {a: {} for a in self.agents}
-        if done:
-            self.agents = []
+        self.agents = [] if truncated else [a for a in self.agents if not term[a]]
         return obs, rewards, term, trunc, infos
 
-    def _obs(self) -> dict[str, np.ndarray]:
+    def _obs(self, agents: list[str] | None = None) -> dict[str, np.ndarray]:
+        agents = self.possible_agents if agents is None else agents
         return {
-            a: np.array([self._pos[i], self._target], np.float32)
-            for i, a in enumerate(self.possible_agents)
+            a: np.array([self._pos[self.possible_agents.index(a)], self._target], np.float32)
+            for a in agents
         }

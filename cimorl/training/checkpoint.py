@@ -9,6 +9,7 @@ collector or touching torch's global RNG.
 
 from __future__ import annotations
 
+import errno
 import os
 import zipfile
 from pathlib import Path
@@ -36,6 +37,19 @@ def save_checkpoint(path: Path | str, state: dict[str, Any]) -> Path:
     try:
         torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp)
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:  # a full disk, a folder made read-only
+        tmp.unlink(missing_ok=True)
+        if isinstance(err, RuntimeError):
+            # torch's zip writer reports a full disk as "unexpected pos N vs M"
+            if "unexpected pos" not in str(err) and "write" not in str(err).lower():
+                raise
+            err = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        reason = os.strerror(err.errno) if err.errno else str(err)
+        raise OSError(
+            err.errno,
+            f"cannot write the checkpoint {str(path)!r}: {reason} (the partial file was "
+            "removed; the previous checkpoint, if any, is intact)",
+        ) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -39,7 +39,14 @@ FILES = {
     "weights": "weights.png",
 }
 #: ``experiment.*`` fields of the run's config an evaluation may override
-OVERRIDABLE = ("eval_weights", "eval_seed", "eval_episodes", "kmeans_clusters", "device")
+OVERRIDABLE = (
+    "eval_weights",
+    "eval_seed",
+    "eval_episodes",
+    "eval_actions",
+    "kmeans_clusters",
+    "device",
+)
 
 
 def evaluate_checkpoint(
@@ -70,8 +77,8 @@ def evaluate_checkpoint(
 
     Returns:
         What ``metrics.json`` holds: ``checkpoint, algo, env, seed, frames, iterations,
-        eval_seed, objectives [K], weights [W, K], returns [W, K] (raw), returns_discounted,
-        bounds`` (the normalisation), ``rollouts`` and ``critic`` (the
+        eval_seed, eval_actions, objectives [K], weights [W, K], returns [W, K] (raw),
+        returns_discounted, bounds`` (the normalisation), ``rollouts`` and ``critic`` (the
         :func:`~cimorl.metrics.pareto_metrics` of each front on the normalised scale, reference
         point included; ``critic`` is ``None`` for envs without a batched reset),
         ``normalised_returns`` ``[W, K]``, ``episode`` (seed, steps, team return, where the
@@ -95,6 +102,7 @@ def evaluate_checkpoint(
             raise ConfigError(f"unknown evaluation option {key!r}; options: {list(OVERRIDABLE)}")
         cfg.experiment[key] = value
     x = cfg.experiment
+    actions = x.get("eval_actions", "mean")  # checkpoints from before the option: the mean
     make_env = make_env_factory(cfg.env, x.device)
     algorithm = load_policy(state, make_env(1, x.eval_seed), device=x.device)
     if not 1 <= x.eval_weights <= algorithm.archive.weights.shape[0]:
@@ -115,6 +123,7 @@ def evaluate_checkpoint(
         gamma=cfg.algo.gamma,
         ref_point=ref_point if ref_point is not None else x.ref_point,
         cluster_seed=cfg.seed,
+        actions=actions,
     )
     ev = evaluator.evaluate(
         algorithm, iteration=state["run"]["iteration"], frames=state["run"]["frames"]
@@ -159,6 +168,7 @@ def evaluate_checkpoint(
         "frames": state["run"]["frames"],
         "iterations": state["run"]["iteration"],
         "eval_seed": x.eval_seed,
+        "eval_actions": actions,
         "objectives": names,
         "weights": weights,
         "returns": returns,
@@ -177,23 +187,14 @@ def evaluate_checkpoint(
 
 
 def _plot_regions(env: Any, state: TensorDictBase) -> list[dict[str, Any]]:
-    """The scenario's regions (``Scenario.regions``) as the trajectory plot draws them."""
+    """The scenario's regions (``Scenario.regions``); each team's home in the team's colour."""
     scenario = scenario_of(env)
     if scenario is None:
         return []
-    out, labelled = [], set()
-    for i, region in enumerate(scenario.regions(state)):
-        kind = region.get("kind", "region")
-        entry = {"center": region["center"], "radius": region["radius"]}
-        if kind == "home":  # one colour per team, as its agents
-            entry.update(color=f"C{i}", label=region.get("label"))
-        else:  # regions of one kind in one colour, with one legend entry
-            entry["color"] = "tab:gray"
-            if kind not in labelled:
-                entry["label"] = f"{kind} regions"
-                labelled.add(kind)
-        out.append(entry)
-    return out
+    return [
+        {**region, "color": f"C{i}"} if region.get("kind") == "home" else region
+        for i, region in enumerate(scenario.regions(state))
+    ]
 
 
 @torch.no_grad()
@@ -223,9 +224,16 @@ def _episode_plots(
             else "fixed weights: this algorithm has no weight predictor"
         ),
     }
+    teams = None
+    if len(groups) > 1:  # teams are the coalitions to draw (a policy shared by the teams)
+        teams = torch.cat([torch.full((td[g, key].shape[-2],), i) for i, g in enumerate(groups)])
     files: dict[str, Path | None] = {
         "weights": plot_weight_trajectories(
-            torch.cat([td[g, key] for g in groups], -2), out / FILES["weights"], names
+            torch.cat([td[g, key] for g in groups], -2),
+            out / FILES["weights"],
+            names,
+            groups=teams,
+            group_name="team",
         )
     }
     files["trajectories"] = None

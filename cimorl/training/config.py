@@ -60,10 +60,12 @@ class ExperimentConfig:
         None  # HV reference in normalised units; None: 0 (random policy)
     )
     eval_seed: int = MISSING
+    eval_actions: str = MISSING  # mean (the Gaussian's mean) | sample (seeded draws)
     weights_seed: int = MISSING  # seed of w*, fixed across training seeds
     kmeans_clusters: int = MISSING  # pruning of the critic's front
     checkpoint_every: int = MISSING  # in collector iterations
     resume: str | None = None  # path of a checkpoint to resume from
+    overwrite: bool = MISSING  # replace a run already in the output directory
     device: str = MISSING
     collector: str = MISSING  # sync | multi | distributed
     collector_workers: int = MISSING
@@ -91,5 +93,6 @@ class EvalConfig:
     out: str = MISSING  # output dir (also Hydra's run dir)
     eval_weights: int | None = MISSING  # the first N of w*; null: the run's experiment.eval_weights
     seed: int | None = MISSING  # env seed; null: the run's experiment.eval_seed
+    actions: str | None = MISSING  # mean | sample; null: the run's experiment.eval_actions
     device: str | None = MISSING  # null: the run's experiment.device
     ref_point: list[float] | None = MISSING  # [K], normalised units; null: the run's

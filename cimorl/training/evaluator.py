@@ -4,7 +4,8 @@ Two fronts per evaluation (Sec. VII), both measured on returns normalised per ob
 run's :class:`~cimorl.training.bounds.ReturnBounds` (0 = the uniform-random policy, 1 = the
 scenario's best):
 
-* the **rollout front**: deterministic rollouts with the weights fixed to each evaluation weight
+* the **rollout front**: rollouts (the policy's mean action by default, or seeded samples) with
+  the weights fixed to each evaluation weight
   (the first ``W`` points of ``w*``), every weight from the same initial states; undiscounted
   team returns (the headline metrics);
 * the **critic front** (the paper's protocol): ``V_φ(z_0, w)`` over all of ``w*`` at one initial
@@ -46,6 +47,8 @@ class Evaluator:
         ref_point: the hypervolume reference in normalised units, ``[K]`` or a scalar; default 0
             (the random policy: only what beats acting at random adds volume).
         cluster_seed: k-means ``random_state``.
+        actions: ``"mean"`` (deterministic) or ``"sample"`` (seeded draws), see
+            :func:`~cimorl.training.rollouts.evaluate_fixed_weights`.
     """
 
     def __init__(
@@ -62,13 +65,14 @@ class Evaluator:
         gamma: float = 0.99,
         ref_point: Any = None,
         cluster_seed: int = 0,
+        actions: str = "mean",
     ) -> None:
         self.make_env = make_env
         self.weights = weights
         self.bounds = bounds
         self.max_steps, self.seed, self.episodes = max_steps, seed, episodes
         self.kmeans_clusters, self.rho, self.gamma = kmeans_clusters, rho, gamma
-        self.cluster_seed = cluster_seed
+        self.cluster_seed, self.actions = cluster_seed, actions
         k = weights.shape[-1]
         ref = np.zeros(k) if ref_point is None else np.asarray(ref_point, dtype=np.float64)
         self.ref_point = np.broadcast_to(ref, (k,)).astype(np.float64)
@@ -101,6 +105,7 @@ class Evaluator:
             self.seed,
             episodes=self.episodes,
             gamma=self.gamma,
+            actions=self.actions,
         )
 
     @torch.no_grad()

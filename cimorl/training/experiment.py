@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +24,9 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
 from cimorl._utils import derived_seed
-from cimorl.algorithms import get_algorithm, to_config
+from cimorl.algorithms import get_algorithm
 from cimorl.envs import ScenarioEnv
-from cimorl.errors import ConfigError
+from cimorl.errors import ConfigError, Interrupted
 from cimorl.training.bounds import ReturnBounds, compute_bounds
 from cimorl.training.checkpoint import load_checkpoint, save_checkpoint
 from cimorl.training.collectors import EnvMaker, make_collector
@@ -36,6 +38,7 @@ from cimorl.training.hooks import (
     LogTraining,
     ProgressBar,
     StopAfter,
+    StopOnSignal,
     log_evaluation,
 )
 from cimorl.training.logging import close_logger, log_images, make_logger
@@ -48,15 +51,14 @@ from cimorl.training.report import (
 )
 from cimorl.training.seeding import rng_state, seed_everything, set_rng_state
 from cimorl.training.trainer import LoopState, Trainer, training_returns
+from cimorl.training.validation import check_output_dir, check_resumable, validate_train_config
 
-__all__ = ["RESUME_SECTIONS", "Experiment", "train"]
+__all__ = ["Experiment", "train"]
 
 log = logging.getLogger("cimorl.training")
 
 #: random streams of the training seed for the collector workers (cimorl._utils.derived_seed)
 _WORKER_STREAM = 100
-#: config sections that must match for a checkpoint to be resumed
-RESUME_SECTIONS = ("env", "algo", "model")
 
 
 class Experiment:
@@ -75,10 +77,10 @@ class Experiment:
     def __init__(self, cfg: DictConfig, out_dir: Path | str = ".") -> None:
         self.cfg = cfg
         self.out = Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
         x, e = cfg.experiment, cfg.env
+        algo_cfg = validate_train_config(cfg)  # every value, before anything is built
         entry = get_algorithm(cfg.algo.algorithm)
-        algo_cfg = to_config(entry.config_cls, cfg.algo)
+        check_output_dir(self.out, resume=x.resume, overwrite=x.overwrite)
         entry.cls.check_budget(
             algo_cfg, num_envs=e.num_envs, max_steps=e.max_steps, total_frames=x.total_frames
         )
@@ -115,7 +117,12 @@ class Experiment:
             device=x.device,
         )
         self.env = TransformedEnv(self.base_env, Compose(*self.algorithm.transforms))
-        self.names = objective_names(self.base_env, self.algorithm.num_objectives)
+        k = self.algorithm.num_objectives
+        if x.ref_point is not None and len(x.ref_point) not in (1, k):
+            raise ConfigError(
+                f"experiment.ref_point has {len(x.ref_point)} entries, the env {k} objectives"
+            )
+        self.names = objective_names(self.base_env, k)
         if self.resume_state is not None:
             bounds = ReturnBounds.from_dict(self.resume_state["run"]["bounds"])
         else:  # fixed seeds and the policy's own generator: nothing drawn from the global RNG
@@ -128,6 +135,7 @@ class Experiment:
                 copies=x.eval_weights,
             )
         (self.out / "bounds.json").write_text(json.dumps(bounds.to_dict(), indent=2))
+        (self.out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         self.evaluator = Evaluator(
             self.make_env,
             self.algorithm.archive.weights[: x.eval_weights].clone(),  # [W, K] of w*
@@ -140,11 +148,15 @@ class Experiment:
             gamma=algo_cfg.gamma,
             ref_point=x.ref_point,
             cluster_seed=cfg.seed,
+            actions=x.eval_actions,
         )
         self.state = LoopState()
+        exp_name = f"{cfg.algo.name}_{e.name}_seed{cfg.seed}"
+        if self.resume_state is not None:  # the restored series is replayed, not appended to
+            shutil.rmtree(self.out / "logs" / exp_name / "scalars", ignore_errors=True)
         self.logger = make_logger(
             cfg.logger.backend,
-            f"{cfg.algo.name}_{e.name}_seed{cfg.seed}",
+            exp_name,
             self.out,
             project=cfg.logger.project,
             mode=cfg.logger.mode,
@@ -161,20 +173,18 @@ class Experiment:
 
     def _load_resume(self, path: str) -> dict[str, Any]:
         state = load_checkpoint(path)
-        saved = state["config"]
-        now = OmegaConf.to_container(self.cfg, resolve=True)
-        diff = [s for s in RESUME_SECTIONS if saved.get(s) != now.get(s)]
-        if diff:
-            raise ConfigError(
-                f"checkpoint {str(path)!r} was written with a different config in {diff}: "
-                "resume with the same env, algo and model settings as the run that wrote it "
-                "(only experiment.* and logger.* may change)"
-            )
+        check_resumable(state["config"], self.cfg, str(path))
         return state
 
     def _restore(self, state: dict[str, Any]) -> None:
         self.algorithm.load_state_dict(state["algorithm"])
         self.state = LoopState.from_state_dict(state["run"])
+        # the logger continues the restored series: every row and evaluation so far, once
+        replay = LogTraining(self.logger)
+        for row in self.state.history:
+            replay.log_row(row, int(row["frames"]))
+        for evaluation in self.state.evaluations:
+            self._evaluated(evaluation)
 
     def generators(self) -> dict[str, torch.Generator]:
         """The env's and the algorithm's own generators (saved for an exact resume)."""
@@ -261,6 +271,7 @@ class Experiment:
             self.total_iterations, enabled=x.progress, start=self.state.iteration
         )
         stop = StopAfter(x.stop_after, self.save_checkpoint)
+        interrupt = StopOnSignal()
         for op in (
             LogTraining(self.logger),
             EvaluateEvery(
@@ -269,32 +280,47 @@ class Experiment:
             progress,
             CheckpointEvery(self.save_checkpoint, x.checkpoint_every),
             stop,
+            interrupt,
         ):
             trainer.register_op("iteration", op)
         try:
-            trainer.train()
-        except KeyboardInterrupt:
-            log.warning(
-                "interrupted at iteration %d: the last checkpoint is kept", self.state.iteration
-            )
-            close_logger(self.logger)
-            raise
+            with interrupt:
+                trainer.train()
         except BaseException:
+            progress.close()
             close_logger(self.logger)  # a wandb run is finished whatever ends the run
             raise
-        finally:
+        if interrupt.received is not None:
             progress.close()
+            path = self.save_checkpoint()
+            close_logger(self.logger)
+            name = signal.Signals(interrupt.received).name
+            raise Interrupted(
+                f"{name}: stopped after iteration {self.state.iteration} of "
+                f"{self.total_iterations} ({self.state.frames} frames); resume with "
+                f"experiment.resume={str(path)!r}",
+                interrupt.received,
+                str(path),
+            )
         if stop.iterations is not None and self.state.iteration >= stop.iterations:
+            progress.close()
             close_logger(self.logger)
             return {"stopped_at": self.state.iteration}
-        return self.finish()
+        return self.finish(progress)
 
-    def finish(self) -> dict[str, Any]:
-        """Final evaluation, metrics files, plots, checkpoint; returns the summary."""
+    def finish(self, progress: ProgressBar | None = None) -> dict[str, Any]:
+        """Final evaluation, metrics files, plots, checkpoint; returns the summary.
+
+        ``progress`` (the run's bar) shows the final evaluation before it closes, so the bar's last
+        figures are the summary's.
+        """
         state = self.state
         if state.evaluations[-1]["iteration"] != state.iteration:
             state.evaluations.append(self.evaluate())
             self._evaluated(state.evaluations[-1])
+        if progress is not None:
+            progress(state)
+            progress.close()
         first, last = state.evaluations[0], state.evaluations[-1]
         initial = self.evaluator.metrics(np.asarray(first["returns"]))
         final = self.evaluator.metrics(np.asarray(last["returns"]))
@@ -310,6 +336,8 @@ class Experiment:
             "ref_point": self.evaluator.ref_point.tolist(),
             "units": initial["units"],
             "bounds": self.evaluator.bounds.to_dict(),
+            "objectives": list(self.names),
+            "weights": self.evaluator.weights.tolist(),  # [W, K]: the evaluation weights
         }
         config = OmegaConf.to_container(cfg, resolve=True)
         write_metrics(

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +23,7 @@ __all__ = [
     "LogTraining",
     "ProgressBar",
     "StopAfter",
+    "StopOnSignal",
     "log_evaluation",
 ]
 
@@ -53,8 +56,12 @@ class LogTraining:
         self.logger = logger
 
     def __call__(self, state: LoopState) -> None:
-        for name, value in state.history[-1].items():
-            self.logger.log_scalar(f"train/{name}", value, step=state.frames)
+        self.log_row(state.history[-1], state.frames)
+
+    def log_row(self, row: dict[str, float], frames: int) -> None:
+        """One row of diagnostics as ``train/<name>`` scalars at ``frames``."""
+        for name, value in row.items():
+            self.logger.log_scalar(f"train/{name}", value, step=frames)
 
 
 class EvaluateEvery:
@@ -135,3 +142,41 @@ class ProgressBar:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+class StopOnSignal:
+    """Turns SIGINT / SIGTERM into a stop at the end of the iteration in progress.
+
+    Use as a context manager around the loop and register it as an ``"iteration"`` hook: the first
+    signal only sets :attr:`received` (the iteration finishes, the run saves and stops); a second
+    one interrupts at once (``KeyboardInterrupt``). Outside the main thread (where Python cannot
+    install handlers) it does nothing.
+    """
+
+    def __init__(self, signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)) -> None:
+        self.signals = signals
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+        log.warning(
+            "%s received: finishing the iteration in progress, then saving (again to stop now)",
+            signal.Signals(signum).name,
+        )
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for s in self.signals:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous.clear()
+
+    def __call__(self, state: LoopState) -> str | None:
+        return STOP if self.received is not None else None

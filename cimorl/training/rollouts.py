@@ -1,4 +1,4 @@
-"""Evaluation rollouts with the weights fixed per evaluation weight w* (deterministic policy).
+"""Evaluation rollouts with the weights fixed per evaluation weight w*.
 
 Every method is evaluated the same way (Sec. VII): the policy is conditioned on a given weight
 vector instead of its own predicted one, one env per weight, so that the returns of all weights
@@ -18,6 +18,9 @@ from torchrl.envs import EnvBase, TransformedEnv
 from cimorl.envs import FixedWeights
 
 __all__ = ["UniformRandomPolicy", "evaluate_fixed_weights", "same_start"]
+
+#: ``evaluate_fixed_weights``' ``actions`` -> how the policy's distributions are read
+_INTERACTION = {"mean": InteractionType.DETERMINISTIC, "sample": InteractionType.RANDOM}
 
 
 def same_start(env: EnvBase, td: TensorDictBase, starts: int) -> TensorDictBase:
@@ -69,8 +72,9 @@ def evaluate_fixed_weights(
     seed: int = 0,
     episodes: int = 1,
     gamma: float = 1.0,
+    actions: str = "mean",
 ) -> dict[str, torch.Tensor]:
-    """Roll out ``episodes`` deterministic episodes per weight; return per-weight team returns.
+    """Roll out ``episodes`` episodes per weight; return per-weight team returns.
 
     All weights start from the same ``episodes`` initial states (:func:`same_start`). Each env's
     own end of episode is honoured: once an env is done its rewards stop counting (it is reset and
@@ -87,6 +91,9 @@ def evaluate_fixed_weights(
         seed: env seed, the same for every evaluation so that they are comparable.
         episodes: initial states per weight (returns are averaged over them).
         gamma: discount of ``returns_discounted`` (``sum_t gamma^t r_t``, the critic's units).
+        actions: ``"mean"``: the policy's deterministic action (a Gaussian's mean); ``"sample"``:
+            actions drawn as in training, from torch's RNG seeded with ``seed`` inside a forked
+            RNG state (reproducible, and the caller's RNG is left as it was).
 
     Returns:
         ``returns`` and ``returns_discounted`` ``[W, K]`` (team mean of the episode return,
@@ -96,6 +103,8 @@ def evaluate_fixed_weights(
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if actions not in _INTERACTION:
+        raise ValueError(f"actions must be one of {sorted(_INTERACTION)}, got {actions!r}")
     w = weights.shape[0]
     base = make_env(w * episodes)
     base.set_seed(seed)
@@ -109,7 +118,9 @@ def evaluate_fixed_weights(
     running = None  # [E, 1, 1]: envs whose episode has not ended yet
     lengths = torch.zeros(w * episodes, dtype=torch.long)
     positions = []
-    with set_interaction_type(InteractionType.DETERMINISTIC):
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
+    with torch.random.fork_rng(devices), set_interaction_type(_INTERACTION[actions]):
+        torch.manual_seed(seed)  # "sample": the same draws in every evaluation
         for t in range(max_steps):
             policy(td)
             out, td = env.step_and_maybe_reset(td)

@@ -115,14 +115,24 @@ class Trainer:
 
 
 def training_returns(batch: TensorDictBase, groups: list[str], max_steps: int) -> dict[str, float]:
-    """Per objective, the mean over envs of the team-mean episode return of a whole-episode batch.
+    """Per objective, the mean team-mean return of the episodes a batch completes.
 
-    Returns ``{"return_obj<i>": value}``, the undiscounted return scaled to ``max_steps`` steps.
+    Each env's own ``("next", "done")`` ends its episodes (envs that end early, PettingZoo ones
+    that crash, count right); a batch in which no episode ends reports the per-step mean scaled to
+    ``max_steps`` steps. Returns ``{"return_obj<i>": value}``.
     """
     import torch
 
-    rewards = torch.cat([batch["next", g, "reward"] for g in groups], -2)  # [*E, T, N, K]
-    steps = batch.shape[-1]  # time is the last batch dim (collectors stack envs before it)
-    per_env = rewards.mean(-2).reshape(-1, steps, rewards.shape[-1]).sum(1)  # [envs, K]
-    per_step = per_env.mean(0) / steps * max_steps
-    return {f"return_obj{i}": v for i, v in enumerate(per_step.tolist())}
+    rewards = torch.cat([batch["next", g, "reward"] for g in groups], -2).mean(-2)  # [*E, T, K]
+    steps, k = rewards.shape[-2:]
+    rewards = rewards.reshape(-1, steps, k)  # [E, T, K]
+    done = batch["next", "done"].reshape(-1, steps)  # [E, T]
+    episode = torch.cumsum(done.long(), -1) - done.long()  # episode index of every step
+    sums = torch.zeros(done.shape[0], steps + 1, k, dtype=rewards.dtype, device=rewards.device)
+    sums.scatter_add_(1, episode.unsqueeze(-1).expand(-1, -1, k), rewards)
+    finished = torch.arange(steps + 1, device=done.device) < done.sum(-1, keepdim=True)  # [E, T+1]
+    if finished.any():
+        per_objective = sums[finished].mean(0)  # [K]
+    else:
+        per_objective = rewards.mean((0, 1)) * max_steps
+    return {f"return_obj{i}": v for i, v in enumerate(per_objective.tolist())}

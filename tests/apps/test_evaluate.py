@@ -95,6 +95,15 @@ def test_the_reference_point_is_in_normalised_units_and_recorded(checkpoints, tm
         assert math.isfinite(low[part]["hypervolume"])
 
 
+def test_sampled_actions_are_recorded_and_reproducible(checkpoints, tmp_path):
+    mean = evaluate_checkpoint(checkpoints["cimorl"], tmp_path / "m")
+    sampled = evaluate_checkpoint(checkpoints["cimorl"], tmp_path / "s", eval_actions="sample")
+    again = evaluate_checkpoint(checkpoints["cimorl"], tmp_path / "t", eval_actions="sample")
+    assert (mean["eval_actions"], sampled["eval_actions"]) == ("mean", "sample")
+    np.testing.assert_array_equal(sampled["returns"], again["returns"])
+    assert not np.allclose(sampled["returns"], mean["returns"])
+
+
 def test_missing_or_foreign_checkpoints_stop_with_one_clear_error(tmp_path, monkeypatch, caplog):
     with pytest.raises(ConfigError, match="does not exist"):
         evaluate_checkpoint(tmp_path / "nope.pt", tmp_path / "out")

@@ -122,7 +122,7 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
 def test_checkpoint_from_another_config_is_refused(tmp_path):
     train(make_cfg(), tmp_path / "a")
     cfg = make_cfg("model.features=8", f"experiment.resume={tmp_path / 'a' / 'checkpoint.pt'}")
-    with pytest.raises(ConfigError, match=r"different config in \['model'\]"):
+    with pytest.raises(ConfigError, match=r"different model.features \(32 in the checkpoint, 8 now\)"):
         Experiment(cfg, tmp_path / "b")
 
 
@@ -131,18 +131,34 @@ def _yaml_layers(group: str, name: str) -> dict:
     data = yaml.safe_load((CONF / group / f"{name}.yaml").read_text())
     merged: dict = {}
     for entry in data.get("defaults", []):
-        if entry == "_self_" or entry.endswith("_schema"):
+        if entry == "_self_" or entry.startswith("/_schema/"):
             continue
         merged.update(_yaml_layers(group, entry.removesuffix("@_here_")))
     merged.update({k: v for k, v in data.items() if k != "defaults"})
     return merged
 
 
-@pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo"])
+@pytest.mark.parametrize(
+    "algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo", "momappo_multi"]
+)
 def test_composition_equals_the_yaml(algo):
     with initialize_config_module("cimorl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"algo={algo}"])
     assert OmegaConf.to_container(cfg.algo) == _yaml_layers("algo", algo)
+
+
+def test_presets_change_what_they_say_and_nothing_else():
+    with initialize_config_module("cimorl.conf", version_base="1.3"):
+        base = OmegaConf.to_container(compose("config"))
+        paper = OmegaConf.to_container(compose("config", overrides=["+preset=paper"]))
+        fast = OmegaConf.to_container(compose("config", overrides=["+preset=throughput"]))
+    assert paper == base  # the paper's table is the default
+    assert (fast["env"]["num_envs"], fast["algo"]["frames_per_batch"]) == (32, 8000)
+    assert (fast["algo"]["minibatch_size"], fast["algo"]["epochs"]) == (2000, 3)
+    for group in ("env", "algo"):
+        fast[group] = {k: v for k, v in fast[group].items() if v == base[group][k]}
+        base[group] = {k: v for k, v in base[group].items() if k in fast[group]}
+    assert fast == base
 
 
 def _cli(*args: str, cwd: Path) -> str:
@@ -277,3 +293,22 @@ def test_a_short_run_visibly_learns(tmp_path):
     evaluations = json.loads((tmp_path / "metrics.json").read_text())["evaluations"]
     collision = [np.mean(np.asarray(e["normalised_returns"])[:, 4]) for e in evaluations]
     assert collision[-1] > collision[0] + 0.5
+
+
+def test_a_pettingzoo_env_that_ends_its_own_episodes_trains_and_evaluates(tmp_path):
+    """Agents crash at random steps (CrazyRL-style): nothing steps a finished PettingZoo env."""
+    from cimorl.training import evaluate_checkpoint
+
+    cfg = make_cfg(
+        "env=pettingzoo",
+        "env.num_envs=2",
+        "env.options.import_path=cimorl.testing:ChaseParallelEnv",
+        "+env.options.kwargs.crash_probability=0.3",
+        "+env.options.kwargs.max_steps=10",
+        "experiment.eval_weights=2",
+    )
+    summary = train(cfg, tmp_path / "run")
+    assert summary["frames"] == 40 and math.isfinite(summary["final"]["expected_utility"])
+    result = evaluate_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "eval")
+    assert np.isfinite(np.asarray(result["returns"])).all()
+    assert result["critic"] is None  # no privileged state: no shared start for the critic front

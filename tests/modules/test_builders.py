@@ -104,3 +104,28 @@ def test_flat_modules_on_the_wrapped_pettingzoo_face():
     assert m.num_objectives == 6
     td = m.encoder(base.reset())
     assert td["agents", "features"].shape == (5, 6, 32)
+
+
+@pytest.mark.parametrize("conditioning", ["concat", "scale"])
+def test_head_conditioning_selects_what_the_policy_sees(conditioning):
+    """With ``scale`` a zero weight on an objective hides its features; with ``concat`` it does not."""
+    torch.manual_seed(0)
+    head = WeightConditionedHead(3, features=4, action_dim=2, conditioning=conditioning)
+    features = torch.randn(5, 2, 3, 4)
+    other = features.clone()
+    other[..., 2, :] = torch.randn(5, 2, 4)  # change only objective 2's features
+    w = torch.tensor([0.5, 0.5, 0.0]).expand(5, 2, 3)
+    loc, scale = head(features, w)
+    loc2, scale2 = head(other, w)
+    hidden = torch.allclose(loc, loc2) and torch.allclose(scale, scale2)
+    assert hidden == (conditioning == "scale")
+    # uniform weights leave the features as they are: both modes agree on the same MLP
+    uniform = torch.full((5, 2, 3), 1 / 3)
+    concat = WeightConditionedHead(3, features=4, action_dim=2)
+    concat.load_state_dict(head.state_dict())
+    torch.testing.assert_close(head(features, uniform), concat(features, uniform))
+
+
+def test_head_rejects_an_unknown_conditioning():
+    with pytest.raises(ValueError, match="conditioning must be 'concat' or 'scale', got 'film'"):
+        WeightConditionedHead(3, features=4, action_dim=2, conditioning="film")

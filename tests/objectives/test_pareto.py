@@ -256,7 +256,8 @@ def test_state_dict_round_trip():
     for name, value in archive.state_dict().items():
         assert torch.equal(restored.state_dict()[name], value), name
     assert set(archive.state_dict()) == {
-        "values", "stamps", "size", "num_inserted", "num_evicted", "utopia", "nadir", "weights"
+        "values", "stamps", "size", "num_inserted", "num_evicted", "utopia", "nadir",
+        "range_floor", "weights",
     }  # fmt: skip
     # both continue identically
     more = torch.randn(30, 3, generator=torch.Generator().manual_seed(10)) + 0.5
@@ -393,3 +394,35 @@ def test_regret_shapes_and_errors():
         archive.regret(torch.full((2,), 0.5), torch.zeros(3))
     with pytest.raises(ValueError, match="do not broadcast"):
         archive.regret(torch.full((4, 3), 1 / 3), torch.zeros(5, 3))
+
+
+# --------------------------------------------------------------------------- range floor
+def test_range_floor_bounds_the_deviation_of_a_flat_objective():
+    """An objective that barely varies (range 0.03) holds no deviation of ~1 once floored."""
+    values = torch.tensor([[10.0, 0.00], [0.0, 0.03], [5.0, 0.01]])
+    plain = ParetoArchive(2, capacity=8, num_weights=4, seed=0)
+    floored = ParetoArchive(2, capacity=8, num_weights=4, seed=0, range_floor=1.0)
+    plain.insert(values)
+    floored.insert(values)
+    w = torch.tensor([0.5, 0.5])
+    v = torch.tensor([10.0, 0.0])  # best on objective 0, worst (by 0.03) on objective 1
+    d_plain = plain._deviation(w, v)
+    d_floored = floored._deviation(w, v)
+    # without the floor the 0.03 gap weighs like the whole 10-unit range of objective 0
+    assert d_plain > 0.4
+    assert d_floored == pytest.approx(0.5 * 0.03 / 1.0, rel=1e-4)
+    # a range already wider than the floor is unchanged: objective 0's scale is 10 in both
+    torch.testing.assert_close(floored.scale()[0], plain.scale()[0])
+    assert floored.scale()[1] == pytest.approx(1.0, rel=1e-4)
+    assert (floored.deviation_nadir() <= floored.utopia - 1.0 + 1e-6).all()
+    # the floor is a buffer: it travels with the state dict
+    again = ParetoArchive(2, capacity=8, num_weights=4, seed=0)
+    again.load_state_dict(floored.state_dict())
+    torch.testing.assert_close(again.scale(), floored.scale())
+
+
+def test_range_floor_rejects_bad_values():
+    with pytest.raises(ValueError, match="range_floor must be a scalar or \\[2\\]"):
+        ParetoArchive(2, range_floor=torch.ones(3))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        ParetoArchive(2, range_floor=-1.0)

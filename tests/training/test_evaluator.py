@@ -36,6 +36,11 @@ def test_low_is_the_random_policy_high_the_analytic_best_and_a_heuristic_lies_be
     np.testing.assert_array_equal(bounds.high[-2:-1], [0.0])  # collision: at best no penalty
     normalised = bounds.normalise(np.stack([bounds.low, bounds.high]))
     np.testing.assert_allclose(normalised, [[0.0] * 6, [1.0] * 6], atol=1e-12)
+    # random agents never break connectivity here: keeping it scores 1 (not 0, which would zero
+    # every hypervolume), and each raw unit lost below the best costs one normalised unit
+    assert bounds.sources[-1].endswith("reached at random: low = high - 1")
+    np.testing.assert_array_equal([bounds.low[-1], bounds.high[-1]], [-1.0, 0.0])
+    assert bounds.normalise(np.array([0.0] * 5 + [-2.5]))[-1] == -1.5
 
     class Greedy(torch.nn.Module):  # the env demo's heuristic: fly to what you can deliver
         def forward(self, td):
@@ -89,3 +94,28 @@ def test_the_random_policy_is_uniform_in_the_action_box_and_seeded():
     b = UniformRandomPolicy(env.full_action_spec, seed=1)(env.reset())["agents", "action"]
     assert torch.equal(a, b) and a.abs().max() <= 1.0
     assert abs(float(a.mean())) < 0.05 and float(a.std()) == pytest.approx(3**-0.5, abs=0.03)
+
+
+def test_sampled_evaluation_is_seeded_differs_from_the_mean_and_leaves_the_rng_alone():
+    from cimorl.modules import make_modules
+
+    make = make_env_factory(ENV)
+    env = make(1, 3)
+    torch.manual_seed(0)
+    policy = make_modules(env, mode=None)["agents"].acting  # weights given, as in evaluation
+    weights = torch.full((2, 6), 1 / 6)
+
+    def run(actions: str) -> torch.Tensor:
+        return evaluate_fixed_weights(
+            lambda n: make(n, 3), policy, weights, 20, 3, episodes=2, actions=actions
+        )["returns"]
+
+    before = torch.get_rng_state()
+    sampled, again, mean = run("sample"), run("sample"), run("mean")
+    assert torch.equal(torch.get_rng_state(), before)  # training's RNG stream is untouched
+    assert torch.equal(sampled, again)  # seeded: every evaluation draws the same actions
+    assert not torch.allclose(sampled, mean)  # the draws are not the mean action
+    with pytest.raises(
+        ValueError, match="actions must be one of \\['mean', 'sample'\\], got 'mode'"
+    ):
+        run("mode")

@@ -136,11 +136,28 @@ def test_hooks_run_in_order_add_to_the_row_and_stop_the_run():
         trainer.register_op("after", print)
 
 
+def _batch(rewards: torch.Tensor, done: torch.Tensor) -> TensorDict:
+    e, t = rewards.shape[:2]
+    nxt = TensorDict(
+        {"agents": TensorDict({"reward": rewards}, [e, t, rewards.shape[2]]), "done": done},
+        [e, t],
+    )
+    return TensorDict({"next": nxt}, [e, t])
+
+
 def test_training_returns_are_the_team_mean_episode_returns():
     rewards = torch.arange(2 * 4 * 3 * 2, dtype=torch.float32).reshape(2, 4, 3, 2)  # [E, T, N, K]
-    batch = TensorDict(
-        {"next": TensorDict({"agents": TensorDict({"reward": rewards}, [2, 4, 3])}, [2, 4])}, [2, 4]
-    )
-    out = training_returns(batch, ["agents"], max_steps=4)
+    done = torch.zeros(2, 4, 1, dtype=torch.bool)
+    done[:, -1] = True  # whole episodes, one per env
+    out = training_returns(_batch(rewards, done), ["agents"], max_steps=4)
     expected = rewards.mean(-2).sum(1).mean(0)  # team mean, episode sum, mean over envs
     assert out == {"return_obj0": float(expected[0]), "return_obj1": float(expected[1])}
+    # episodes that end early (a crash): each completed episode counts, the unfinished one not
+    done = torch.zeros(2, 4, 1, dtype=torch.bool)
+    done[0, 1], done[0, 3], done[1, 2] = True, True, True  # env 1's second episode is cut off
+    team = rewards.mean(-2)  # [E, T, K]
+    episodes = torch.stack([team[0, :2].sum(0), team[0, 2:].sum(0), team[1, :3].sum(0)])
+    out = training_returns(_batch(rewards, done), ["agents"], max_steps=4)
+    torch.testing.assert_close(
+        torch.tensor([out["return_obj0"], out["return_obj1"]]), episodes.mean(0)
+    )

@@ -1,6 +1,6 @@
 # CIMORL (paper, training-parameter table).
 defaults:
-  - cimorl_schema
+  - /_schema/algo/cimorl@_here_
   - _base/ppo@_here_
   - _self_
 name: cimorl

@@ -1,6 +1,6 @@
 # MOMAPPO (MOMAland baseline): MAPPO on the linear scalarisation, weights from a fixed set.
 defaults:
-  - momappo_schema
+  - /_schema/algo/momappo@_here_
   - _base/ppo@_here_
   - _self_
 name: momappo

@@ -1,6 +1,6 @@
 # Multi-team attacker-defender (paper Sec. VII-B): one attack objective per opponent, defence.
 defaults:
-  - env_schema
+  - /_schema/env@_here_
   - _self_
 name: attack_defend
 _target_: cimorl.envs:AttackDefendEnv

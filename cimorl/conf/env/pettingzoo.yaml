@@ -1,6 +1,6 @@
 # Any PettingZoo ParallelEnv with vector rewards (MOMAland's reward_space API), by import path.
 defaults:
-  - env_schema
+  - /_schema/env@_here_
   - _self_
 name: pettingzoo
 _target_: cimorl.envs:make_pettingzoo_env

@@ -1,6 +1,6 @@
 # Multi-resource assignment (paper Sec. VII-A): K consumers, collision, connectivity.
 defaults:
-  - env_schema
+  - /_schema/env@_here_
   - _self_
 name: resource
 _target_: cimorl.envs:ResourceAssignmentEnv

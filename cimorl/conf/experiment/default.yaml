@@ -1,14 +1,18 @@
 defaults:
-  - experiment_schema
+  - /_schema/experiment@_here_
   - _self_
 total_frames: 40000
 eval_every: 5
 eval_weights: 32
 eval_episodes: 2
 eval_seed: 12345
+# mean: act with each Gaussian's mean (deterministic); sample: draw actions as in training, from
+# a generator seeded with eval_seed (reproducible, the training RNG untouched): docs/training.md
+eval_actions: mean
 weights_seed: 0  # w* (training regret and evaluation weights): the same for every training seed
 kmeans_clusters: 20
 checkpoint_every: 5
+overwrite: false  # a directory that holds a run is refused unless resumed into
 device: cpu
 collector: sync
 collector_workers: 1

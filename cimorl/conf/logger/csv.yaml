@@ -1,5 +1,5 @@
 defaults:
-  - logger_schema
+  - /_schema/logger@_here_
   - _self_
 backend: csv
 project: cimorl

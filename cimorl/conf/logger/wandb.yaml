@@ -1,6 +1,6 @@
 # wandb runs offline unless you are logged in (then set mode=online).
 defaults:
-  - logger_schema
+  - /_schema/logger@_here_
   - _self_
 backend: wandb
 project: cimorl

@@ -1,10 +1,13 @@
 defaults:
-  - model_schema
+  - /_schema/model@_here_
   - _self_
 features: 32
 hidden: [32, 32]
 normalisation: minmax
 share_parameters: true
+# how the actor takes its weights: concat appends w to the objective features; scale also
+# multiplies objective k's features by K w_k (modules/policy.py)
+conditioning: concat
 # OpinionDynamicsWeights options: one RK4 substep of dt 0.25 per env step (4 vector-field
 # evaluations, so 4 neighbour exchanges per step) instead of the module's 4 substeps (16): the
 # update is ~2x faster and the ODE still converges within a few env steps (docs/weights.md)

@@ -23,4 +23,7 @@ archive_points: 512  # per-agent value vectors inserted per batch, at most
 # the deviation from the utopia (j_max, archive, regret, advantage scales): range divides by the
 # utopia-nadir range of each objective; paper by |v*| as Eq. (8) prints it (docs/objectives.md)
 deviation: range
+# the smallest utopia-nadir range, as a fraction of each objective's value scale
+# (r_max - r_min) / (1 - gamma): keeps noise in a barely varying objective from holding j_max
+deviation_floor: 0.01
 rho: 0.01

@@ -1,6 +1,6 @@
 # The toy scenario of tests/toy_scenario.py (found through hydra.searchpath).
 defaults:
-  - env_schema
+  - /_schema/env@_here_
   - _self_
 name: toy
 _target_: toy_scenario:BeaconEnv
