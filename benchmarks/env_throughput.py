@@ -74,13 +74,13 @@ def pettingzoo_face(pz_cls, steps: int) -> float:
     return steps * n / (time.perf_counter() - start)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(
         f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "

@@ -102,7 +102,7 @@ def convergence(seeds: int, steps: int) -> list[dict]:
     return [dict(example.run(steps=steps, seed=seed), seed=seed) for seed in range(seeds)]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[5, 20, 100])
     parser.add_argument("--envs", type=int, default=1024)
@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="few repeats, small loop reference")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)

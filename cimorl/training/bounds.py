@@ -10,7 +10,8 @@ returns normalised per objective between
   with a fixed seed), and
 * ``high``: the scenario's **analytic best** (:meth:`Scenario.return_upper_bound`: 0 for
   collision and connectivity, every deliverable unit for the deliveries), else the per-step
-  reward bound times the episode length, else ``low + 1`` (then the unit is one raw unit),
+  reward bound times the episode length, else ``low + 1`` (then the unit is one raw unit;
+  where the random policy already reaches ``high``, ``low = high - 1`` instead),
 
 so 0 means "as good as acting at random" and 1 "the best the scenario allows". Both are computed
 once per run, from fixed seeds, written beside the run (``bounds.json``) and into the metrics.
@@ -48,7 +49,8 @@ class ReturnBounds:
         high_discounted: ``[K]`` the discounted best (the undiscounted bound).
         gamma: the discount of the ``*_discounted`` bounds.
         sources: where each ``high`` comes from: ``"analytic"``, ``"reward bound"`` or
-            ``"low + 1"``.
+            ``"low + 1"``; ``", reached at random: low = high - 1"`` is appended where the random
+            policy already reaches the best (then ``low`` is one raw unit below it).
     """
 
     low: np.ndarray
@@ -147,10 +149,16 @@ def compute_bounds(
     high, source = _upper(probe, max_steps, episodes)
     sources = [source] * k
     if high is None:
-        high = low + 1.0
-    # a bound the random policy already reaches (or beats) leaves nothing to learn: unit span
+        return ReturnBounds(low, low + 1.0, low_d, low_d + 1.0, gamma, ["low + 1"] * k)
+    # a best the random policy already reaches (connectivity random agents never break): reaching
+    # it scores 1, one raw unit below it 0, so that the objective neither zeroes the hypervolume
+    # (reference point 0) nor hides a policy that does worse than random there
     flat = high - low < _MIN_SPAN
-    high = np.where(flat, low + 1.0, high)
-    sources = ["low + 1" if f else s for f, s in zip(flat, sources, strict=True)]
-    high_d = np.where(flat, low_d + 1.0, np.maximum(high, low_d + _MIN_SPAN))
+    low = np.where(flat, high - 1.0, low)
+    low_d = np.where(flat, high - 1.0, low_d)
+    sources = [
+        f"{s}, reached at random: low = high - 1" if f else s
+        for f, s in zip(flat, sources, strict=True)
+    ]
+    high_d = np.maximum(high, low_d + _MIN_SPAN)
     return ReturnBounds(low, high, low_d, high_d, gamma, sources)

@@ -1,0 +1,92 @@
+"""Every benchmark runs, on tiny sizes, so that none of them rots between measurements."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests._common import TINY
+
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_benchmark_has_a_smoke_run_here():
+    assert {p.stem for p in BENCHMARKS.glob("*.py")} == set(SMOKE)
+
+
+SMOKE = {
+    "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
+    "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
+    "train_throughput": ["--preset", "smoke", "--iterations", "1", "--profile"],
+    # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
+    "quality_run": ["--frames", "40", "--eval-every", "1", "--out", "{tmp}/run", *TINY[:5]],
+}
+
+
+@pytest.mark.parametrize("name", sorted(set(SMOKE) - {"quality_run"}))  # that one: below
+def test_benchmark_runs(name, capsys, tmp_path):
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        _load(name).main([a.format(tmp=tmp_path) for a in SMOKE[name]])
+    finally:
+        torch.set_num_threads(threads)  # a benchmark sets its own
+    out = capsys.readouterr().out
+    assert out.strip(), f"{name} printed nothing"
+
+
+def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
+    """The checks follow the run's files: a doctored run that meets every criterion holds all."""
+    import json
+
+    module = _load("quality_run")
+    run = tmp_path / "run"
+    module.main([a.format(tmp=tmp_path) for a in SMOKE["quality_run"]])
+    assert "held:" in capsys.readouterr().out
+    metrics = json.loads((run / "metrics.json").read_text())
+    k = len(metrics["summary"]["objectives"])
+    weights = metrics["summary"]["weights"]
+    last = metrics["evaluations"][-1]
+    start = metrics["evaluations"][0]["normalised_returns"]
+    # every objective better than at the start, by a weight-dependent 0.3-wide spread
+    last["normalised_returns"] = [
+        [s + 0.5 + 0.3 * i / (len(weights) - 1) for s in row] for i, row in enumerate(start)
+    ]
+    last["critic_metrics"]["cardinality"] = 5
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    rows = (run / "metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    balanced = [
+        ",".join(
+            str(1 / k) if h.startswith("j_max_hist_") else v
+            for h, v in zip(header, r.split(","), strict=True)
+        )
+        for r in rows[1:]
+    ]
+    (run / "metrics.csv").write_text("\n".join([rows[0], *balanced]) + "\n")
+    result = module.criteria(run)
+    assert all(result["checks"].values()), result["checks"]
+    # and each criterion can fail on its own: pin j_max on one objective
+    pinned = [
+        ",".join(
+            ("1.0" if h == "j_max_hist_0" else "0.0") if h.startswith("j_max_hist_") else v
+            for h, v in zip(header, r.split(","), strict=True)
+        )
+        for r in rows[1:]
+    ]
+    (run / "metrics.csv").write_text("\n".join([rows[0], *pinned]) + "\n")
+    checks = module.criteria(run)["checks"]
+    assert not checks["no objective holds j_max > 60% after the first tenth"]
+    assert sum(checks.values()) == len(checks) - 1
