@@ -201,7 +201,7 @@ def make_cimorl_modules(
     mode: str | None = "full",
     weights_kwargs: dict[str, Any] | None = None,
     share: CIMORLModules | None = None,
-    conditioning: str = "concat",
+    conditioning: str = "scale",
 ) -> CIMORLModules:
     """Assemble one group's modules from an encoder factory (called twice: policy and critic).
 
@@ -218,7 +218,7 @@ def make_cimorl_modules(
             for no weight predictor (the weights are given, as in MOMAPPO).
         weights_kwargs: more arguments of ``OpinionDynamicsWeights``.
         share: reuse this group's networks (parameter sharing across teams) under ``group``.
-        conditioning: how the actor takes its weights (``WeightConditionedHead``).
+        conditioning: how the actor and the critic take their weights (``WeightConditionedHead``).
     """
     if share is not None:
         return share.rekeyed(group, n_agents=n_agents, action_spec=action_spec)
@@ -234,7 +234,7 @@ def make_cimorl_modules(
         head=WeightConditionedHead(
             num_objectives, features, action_dim, hidden, conditioning=conditioning
         ),
-        value_head=VectorValueHead(num_objectives, features, hidden),
+        value_head=VectorValueHead(num_objectives, features, hidden, conditioning=conditioning),
         weights=weights,
     )
     return CIMORLModules.wrap(
@@ -277,7 +277,7 @@ def make_modules(
     weights_kwargs: dict[str, Any] | None = None,
     share_parameters: bool = True,
     encoder: type | None = None,
-    conditioning: str = "concat",
+    conditioning: str = "scale",
 ) -> dict[str, CIMORLModules]:
     """CIMORL modules for every group of ``env`` (an untransformed env: its specs give every size).
 
@@ -296,7 +296,7 @@ def make_modules(
         share_parameters: share networks between groups with the same per-agent specs.
         encoder: an encoder class with ``for_env(env, group, features=, hidden=,
             normalisation=)``, overriding the scenario's.
-        conditioning: how the actor takes its weights (``WeightConditionedHead``).
+        conditioning: how the actor and the critic take their weights (``WeightConditionedHead``).
 
     Examples:
         >>> from cimorl.envs import AttackDefendEnv

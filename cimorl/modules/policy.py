@@ -17,6 +17,12 @@ from cimorl.modules.encoders import mlp
 __all__ = ["VectorValueHead", "WeightConditionedHead", "make_actor", "make_critic"]
 
 
+def _check_conditioning(conditioning: str) -> str:
+    if conditioning not in ("concat", "scale"):
+        raise ValueError(f"conditioning must be 'concat' or 'scale', got {conditioning!r}")
+    return conditioning
+
+
 class WeightConditionedHead(nn.Module):
     """Gaussian parameters from objective features and weights: ``[f_1..f_K, w] -> MLP -> (μ, σ)``.
 
@@ -35,7 +41,7 @@ class WeightConditionedHead(nn.Module):
         min_scale: floor of the standard deviation.
         bound: half-width of the action box the mean is squashed into.
         init_scale: standard deviation at initialisation.
-        conditioning: ``"concat"`` or ``"scale"`` (see above).
+        conditioning: ``"scale"`` (default) or ``"concat"`` (see above).
     """
 
     def __init__(
@@ -47,14 +53,12 @@ class WeightConditionedHead(nn.Module):
         min_scale: float = 1e-3,
         bound: float = 1.0,
         init_scale: float = 0.5,
-        conditioning: str = "concat",
+        conditioning: str = "scale",
     ) -> None:
         super().__init__()
         if init_scale <= min_scale:
             raise ValueError(f"init_scale ({init_scale}) must exceed min_scale ({min_scale})")
-        if conditioning not in ("concat", "scale"):
-            raise ValueError(f"conditioning must be 'concat' or 'scale', got {conditioning!r}")
-        self.conditioning = conditioning
+        self.conditioning = _check_conditioning(conditioning)
         self.num_objectives, self.features = num_objectives, features
         self.net = mlp(num_objectives * features + num_objectives, 2 * action_dim, hidden)
         self.min_scale, self.bound = min_scale, bound
@@ -84,17 +88,29 @@ class WeightConditionedHead(nn.Module):
 
 
 class VectorValueHead(nn.Module):
-    """The vector critic's head: ``[f_1..f_K, w] -> MLP -> V ∈ ℝ^K`` per agent."""
+    """The vector critic's head: ``[f_1..f_K, w] -> MLP -> V ∈ ℝ^K`` per agent.
+
+    ``conditioning`` as in :class:`WeightConditionedHead`: with ``"scale"`` objective k's
+    features are multiplied by ``K w_k`` first, so that ``V(z, w)`` varies with ``w`` and the
+    critic's front over w* (Sec. VII) is more than one point.
+    """
 
     def __init__(
-        self, num_objectives: int, features: int, hidden: Sequence[int] = (32, 32)
+        self,
+        num_objectives: int,
+        features: int,
+        hidden: Sequence[int] = (32, 32),
+        conditioning: str = "scale",
     ) -> None:
         super().__init__()
+        self.conditioning = _check_conditioning(conditioning)
         self.num_objectives, self.features = num_objectives, features
         self.net = mlp(num_objectives * features + num_objectives, num_objectives, hidden)
 
     def forward(self, features: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """``features`` [*B, N, K, F], ``weights`` [*B, N, K] -> values [*B, N, K]."""
+        if self.conditioning == "scale":  # [*B, N, K, F] * [*B, N, K, 1]
+            features = features * (self.num_objectives * weights).unsqueeze(-1)
         return self.net(torch.cat([features.flatten(-2), weights], -1))
 
 

@@ -9,7 +9,12 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
 from cimorl.envs import ResourceAssignmentEnv
-from cimorl.modules import WeightConditionedHead, make_flat_modules, make_resource_modules
+from cimorl.modules import (
+    VectorValueHead,
+    WeightConditionedHead,
+    make_flat_modules,
+    make_resource_modules,
+)
 
 
 def test_stack_runs_in_a_collector_and_writes_every_key():
@@ -106,26 +111,37 @@ def test_flat_modules_on_the_wrapped_pettingzoo_face():
     assert td["agents", "features"].shape == (5, 6, 32)
 
 
+@pytest.mark.parametrize("head_class", [WeightConditionedHead, VectorValueHead])
 @pytest.mark.parametrize("conditioning", ["concat", "scale"])
-def test_head_conditioning_selects_what_the_policy_sees(conditioning):
+def test_conditioning_selects_what_the_networks_see(head_class, conditioning):
     """With ``scale`` a zero weight on an objective hides its features; with ``concat`` it does not."""
     torch.manual_seed(0)
-    head = WeightConditionedHead(3, features=4, action_dim=2, conditioning=conditioning)
+    args = (3, 4, 2) if head_class is WeightConditionedHead else (3, 4)
+    head = head_class(*args, conditioning=conditioning)
     features = torch.randn(5, 2, 3, 4)
     other = features.clone()
     other[..., 2, :] = torch.randn(5, 2, 4)  # change only objective 2's features
     w = torch.tensor([0.5, 0.5, 0.0]).expand(5, 2, 3)
-    loc, scale = head(features, w)
-    loc2, scale2 = head(other, w)
-    hidden = torch.allclose(loc, loc2) and torch.allclose(scale, scale2)
+    hidden = all(
+        torch.allclose(a, b)
+        for a, b in zip(_out(head, features, w), _out(head, other, w), strict=True)
+    )
     assert hidden == (conditioning == "scale")
     # uniform weights leave the features as they are: both modes agree on the same MLP
     uniform = torch.full((5, 2, 3), 1 / 3)
-    concat = WeightConditionedHead(3, features=4, action_dim=2)
+    concat = head_class(*args, conditioning="concat")
     concat.load_state_dict(head.state_dict())
-    torch.testing.assert_close(head(features, uniform), concat(features, uniform))
+    for a, b in zip(_out(head, features, uniform), _out(concat, features, uniform), strict=True):
+        torch.testing.assert_close(a, b)
 
 
-def test_head_rejects_an_unknown_conditioning():
+def _out(head, features, weights) -> tuple[torch.Tensor, ...]:
+    out = head(features, weights)
+    return out if isinstance(out, tuple) else (out,)
+
+
+def test_heads_reject_an_unknown_conditioning():
     with pytest.raises(ValueError, match="conditioning must be 'concat' or 'scale', got 'film'"):
         WeightConditionedHead(3, features=4, action_dim=2, conditioning="film")
+    with pytest.raises(ValueError, match="got 'film'"):
+        VectorValueHead(3, features=4, conditioning="film")

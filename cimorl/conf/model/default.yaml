@@ -5,9 +5,11 @@ features: 32
 hidden: [32, 32]
 normalisation: minmax
 share_parameters: true
-# how the actor takes its weights: concat appends w to the objective features; scale also
-# multiplies objective k's features by K w_k (modules/policy.py)
-conditioning: concat
+# how the actor and the critic take their weights: concat appends w to the objective features; scale also
+# multiplies objective k's features by K w_k (modules/policy.py). With concat the 300k-frame
+# quality run learnt a policy that ignored its weight (spread 0 across the evaluation weights);
+# with scale the weights move the returns (docs/benchmarks.md, "Learning quality")
+conditioning: scale
 # OpinionDynamicsWeights options: one RK4 substep of dt 0.25 per env step (4 vector-field
 # evaluations, so 4 neighbour exchanges per step) instead of the module's 4 substeps (16): the
 # update is ~2x faster and the ODE still converges within a few env steps (docs/weights.md)
