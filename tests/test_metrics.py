@@ -357,6 +357,21 @@ def test_front_from_values_picks_one_point_per_cluster():
     assert index.tolist() == [3, 10, 17]
 
 
+def test_front_from_values_counts_noise_as_one_point_at_its_resolution():
+    """A critic that barely moves with the weight: 1e-6 apart is one point, not n_clusters."""
+    rng = np.random.default_rng(0)
+    base = np.array([0.3, -0.2, 0.9])
+    t = rng.random((200, 1))
+    values = base + 1e-6 * np.concatenate([t, 1 - t, rng.random((200, 1))], 1)  # a tiny front
+    assert len(front_from_values(values, n_clusters=20)) == 20  # noise read as a wide front
+    assert len(front_from_values(values, n_clusters=20, resolution=0.01)) == 1
+    # a real front is kept: 1 % cells on a unit quarter circle leave every cluster its point
+    circle = _quarter_circle(200)
+    assert len(front_from_values(circle, n_clusters=10, resolution=[0.01, 0.01])) == 10
+    with pytest.raises(ValueError, match="resolution must be finite and >= 0"):
+        front_from_values(circle, n_clusters=10, resolution=-1.0)
+
+
 def test_front_from_values_keeps_small_fronts_and_scales_objectives():
     values = np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.5], [0.1, 0.1], [0.5, 0.5]])
     # fewer distinct non-dominated points than clusters: all of them, one copy each

@@ -137,6 +137,7 @@ def front_from_values(
     seed: int = 0,
     *,
     scale: bool = True,
+    resolution: ArrayLike = 0.0,
     return_index: bool = False,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Pareto-front approximation from the critic over the weight set, pruned by k-means.
@@ -156,6 +157,10 @@ def front_from_values(
         seed: k-means ``random_state``; the same seed gives the same front.
         scale: cluster on objectives min-max scaled over the front (so that an objective with a
             large range does not decide the clusters alone); the returned points are unscaled.
+        resolution: ``[K]`` (or a scalar), in the units of ``values``: vectors that fall in the
+            same cell of this grid count as one point (the first kept), and no objective's span
+            is scaled up past it. Without it, a critic whose values move by 1e-6 across the
+            weights gives ``n_clusters`` copies of its noise and reads as a wide front.
         return_index: also return the rows of ``values`` that were kept.
 
     Returns:
@@ -172,11 +177,17 @@ def front_from_values(
     if n_clusters < 1:
         raise ValueError(f"n_clusters must be >= 1, got n_clusters={n_clusters}")
     arr = as_points("values", values)
+    res = np.broadcast_to(np.asarray(resolution, dtype=np.float64), arr.shape[-1:])
+    if not (np.isfinite(res).all() and (res >= 0).all()):
+        raise ValueError(f"resolution must be finite and >= 0, got {res.tolist()}")
     index = non_dominated_indices(arr)
+    if (res > 0).any():  # one point per occupied cell of the grid
+        cells = np.floor(arr[index] / np.where(res > 0, res, 1.0)) * (res > 0)
+        index = np.sort(index[np.unique(cells, axis=0, return_index=True)[1]])
     if index.shape[0] > n_clusters:
         x = arr[index]
         if scale:
-            low, span = x.min(axis=0), np.ptp(x, axis=0)
+            low, span = x.min(axis=0), np.maximum(np.ptp(x, axis=0), res)
             x = (x - low) / np.where(span > 0, span, 1.0)
         from sklearn.cluster import KMeans
 

@@ -28,7 +28,10 @@ from cimorl.training.bounds import ReturnBounds
 from cimorl.training.envs import EnvFactory
 from cimorl.training.rollouts import evaluate_fixed_weights, same_start
 
-__all__ = ["Evaluator"]
+__all__ = ["FRONT_RESOLUTION", "Evaluator"]
+
+#: critic values closer than this fraction of the random-to-best span count as one front point
+FRONT_RESOLUTION = 0.01
 
 
 class Evaluator:
@@ -119,7 +122,13 @@ class Evaluator:
         env.set_seed(self.seed)
         td = same_start(env, env.reset(), 1)  # every w* from the same initial state
         values = algorithm.critic_values(td, weights).cpu().numpy()
-        return front_from_values(values, self.kmeans_clusters, seed=self.cluster_seed)
+        low, high = self.bounds.pair(discounted=True)
+        return front_from_values(
+            values,
+            self.kmeans_clusters,
+            seed=self.cluster_seed,
+            resolution=FRONT_RESOLUTION * (high - low),  # 1 % of random-to-best, per objective
+        )
 
     def evaluate(self, algorithm: Algorithm, *, iteration: int, frames: int) -> dict[str, Any]:
         """One evaluation.
