@@ -459,3 +459,19 @@ def test_plot_trajectories_teams(tmp_path):
     assert len(_legend_texts(small)) == 8 + 3
     plain = plot_trajectories(pos, tmp_path / "plain.png", box=None, return_figure=True)[1]
     assert _legend_texts(plain) == ["20 agents, one colour each", "start", "end"]
+
+
+def test_frame_ticks_are_compact_and_few(tmp_path):
+    from cimorl.plots import plot_objective_curves
+
+    rng = np.random.default_rng(0)
+    frames = np.linspace(0, 300_000, 16)
+    _, fig = plot_objective_curves(
+        frames, rng.random((16, 4, 2)), rng.dirichlet(np.ones(2), 4), tmp_path / "o.png",
+        return_figure=True,
+    )  # fmt: skip
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert 2 <= len(labels) <= 6 and all(len(s) <= 5 for s in labels), labels
+    assert {"100k", "200k"} <= set(labels), labels

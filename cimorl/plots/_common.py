@@ -58,6 +58,22 @@ def _wrap(text: str, width_in: float, fontsize: float = 12.0) -> str:
     return "\n".join(textwrap.wrap(text, chars)) or text
 
 
+def _compact_number(x: float, _pos: object = None) -> str:
+    """``150000 -> '150k'``, ``2500000 -> '2.5M'``: tick labels that do not run into each other."""
+    for size, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= size:
+            return f"{x / size:g}{suffix}"
+    return f"{x:g}"
+
+
+def _compact_x(ax: Any) -> None:
+    """Compact labels and at most 5 ticks on ``ax``'s x axis (frames, iterations)."""
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
+    ax.xaxis.set_major_formatter(FuncFormatter(_compact_number))
+
+
 def _grid(n: int) -> tuple[int, int]:
     """Rows and columns for ``n`` panels: one row up to 3, then 2 x 2, then 3 columns."""
     ncols = n if n <= 3 else (2 if n == 4 else 3)

@@ -7,7 +7,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from cimorl._utils import to_numpy
-from cimorl.plots._common import ArrayLike, PathLike, _figure, _grid, _names, _save, _wrap
+from cimorl.plots._common import (
+    ArrayLike,
+    PathLike,
+    _compact_x,
+    _figure,
+    _grid,
+    _names,
+    _save,
+    _wrap,
+)
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -87,6 +96,7 @@ def plot_learning_curves(
             ax.plot(x, y, color="C0")
         ax.set_title(_wrap(labels.get(name, name), 3.6, 11.0), fontsize=11.0)
         ax.set_xlabel(xlabel)
+        _compact_x(ax)
         ax.grid(alpha=0.3)
     if title is not None:
         fig.suptitle(_wrap(title, 4.0 * ncols))
@@ -153,6 +163,7 @@ def plot_objective_curves(
         ax.plot(x, y[:, favoured[i], i], color="C1", linestyle="--", label="weight favouring it")
         ax.set_title(names[i])
         ax.set_xlabel("frames")
+        _compact_x(ax)
         ax.grid(alpha=0.3)
     axes.flat[0].set_ylabel("normalised return (0 random, 1 best)")
     axes.flat[0].legend(fontsize="small")
