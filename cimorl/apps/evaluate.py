@@ -47,16 +47,24 @@ def _app(cfg: DictConfig) -> None:
         r = evaluate_checkpoint(cfg.checkpoint, out, ref_point=ref, **overrides)
     lines = [
         f"cimorl-eval {r['algo']} on {r['env']} ({r['frames']} frames, "
-        f"{len(r['returns'])} weights, seed {r['eval_seed']})"
+        f"{len(r['returns'])} weights, seed {r['eval_seed']}, {r['eval_actions']} actions)"
     ]
     for part in ("rollouts", "critic"):
         if r[part] is not None:
-            m = r[part]
-            lines.append(
-                f"  {part + ':':9} hypervolume {m['hypervolume']:.4g}, expected utility "
-                f"{m['expected_utility']:.4g}, cardinality {m['cardinality']}"
-            )
+            lines.append(f"  {part + ':':9} {headline(r[part])}")
     print("\n".join([*lines, f"  outputs in {out}"]))
+
+
+def headline(m: dict) -> str:
+    """One front's metrics in words: a one-point front or a zero volume says what it means."""
+    text = f"expected utility {m['expected_utility']:.4g}, "
+    if m["cardinality"] < 2:
+        text += "one non-dominated point (a degenerate front: no trade-off across the weights)"
+    else:
+        text += f"{m['cardinality']} non-dominated points"
+    if m["hypervolume"] > 0:
+        return f"hypervolume {m['hypervolume']:.4g}, {text}"
+    return f"hypervolume 0 (no point beats the reference point on every objective), {text}"
 
 
 def main() -> None:

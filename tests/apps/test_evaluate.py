@@ -128,6 +128,15 @@ def test_missing_or_foreign_checkpoints_stop_with_one_clear_error(tmp_path, monk
     assert "nope.pt' does not exist" in caplog.text
 
 
+def test_the_headline_names_degenerate_fronts_and_empty_volumes():
+    from cimorl.apps.evaluate import headline
+
+    one = headline({"hypervolume": 0.2, "expected_utility": 0.1, "cardinality": 1})
+    assert one.startswith("hypervolume 0.2,") and "degenerate front" in one
+    none = headline({"hypervolume": 0.0, "expected_utility": -0.3, "cardinality": 7})
+    assert "no point beats the reference point" in none and "7 non-dominated points" in none
+
+
 def test_console_form_runs_as_a_module(checkpoints, tmp_path):
     out = tmp_path / "eval"
     done = subprocess.run(
