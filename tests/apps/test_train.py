@@ -122,7 +122,9 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
 def test_checkpoint_from_another_config_is_refused(tmp_path):
     train(make_cfg(), tmp_path / "a")
     cfg = make_cfg("model.features=8", f"experiment.resume={tmp_path / 'a' / 'checkpoint.pt'}")
-    with pytest.raises(ConfigError, match=r"different model.features \(32 in the checkpoint, 8 now\)"):
+    with pytest.raises(
+        ConfigError, match=r"different model.features \(32 in the checkpoint, 8 now\)"
+    ):
         Experiment(cfg, tmp_path / "b")
 
 
@@ -280,7 +282,7 @@ def test_a_short_run_visibly_learns(tmp_path):
         "algo.frames_per_batch=200",
         "algo.minibatch_size=100",
         "algo.epochs=4",
-        "experiment.total_frames=1600",
+        "experiment.total_frames=2400",
         "experiment.eval_weights=8",
         "experiment.checkpoint_every=0",
     )

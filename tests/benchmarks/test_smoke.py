@@ -6,6 +6,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests._common import TINY
@@ -30,7 +31,16 @@ SMOKE = {
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
     "train_throughput": ["--preset", "smoke", "--iterations", "1", "--profile"],
     # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
-    "quality_run": ["--frames", "40", "--eval-every", "1", "--out", "{tmp}/run", *TINY[:5]],
+    "quality_run": [
+        "--frames",
+        "40",
+        "--eval-every",
+        "1",
+        "--out",
+        "{tmp}/run",
+        "--sample",
+        *TINY[:5],
+    ],
 }
 
 
@@ -54,7 +64,8 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     module = _load("quality_run")
     run = tmp_path / "run"
     module.main([a.format(tmp=tmp_path) for a in SMOKE["quality_run"]])
-    assert "held:" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "held:" in printed and "final checkpoint with sampled actions" in printed
     metrics = json.loads((run / "metrics.json").read_text())
     k = len(metrics["summary"]["objectives"])
     weights = metrics["summary"]["weights"]
@@ -64,7 +75,10 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     last["normalised_returns"] = [
         [s + 0.5 + 0.3 * i / (len(weights) - 1) for s in row] for i, row in enumerate(start)
     ]
-    last["critic_metrics"]["cardinality"] = 5
+    low, high = (
+        np.asarray(metrics["summary"]["bounds"][b]) for b in ("low_discounted", "high_discounted")
+    )
+    last["critic_front"] = [(low + (high - low) * i / 4).tolist() for i in range(5)]  # 5 points
     (run / "metrics.json").write_text(json.dumps(metrics))
     rows = (run / "metrics.csv").read_text().splitlines()
     header = rows[0].split(",")
@@ -88,5 +102,18 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     ]
     (run / "metrics.csv").write_text("\n".join([rows[0], *pinned]) + "\n")
     checks = module.criteria(run)["checks"]
-    assert not checks["no objective holds j_max > 60% after the first tenth"]
+    assert checks["no objective holds j_max > 60% after the first tenth"] is False
     assert sum(checks.values()) == len(checks) - 1
+    # a method without a worst objective (MOMAPPO logs no j_max_hist): that check is n/a
+    keep = [i for i, h in enumerate(header) if not h.startswith("j_max_hist_")]
+    (run / "metrics.csv").write_text(
+        "\n".join(",".join(r.split(",")[i] for i in keep) for r in rows) + "\n"
+    )
+    result = module.criteria(run)
+    assert result["checks"]["no objective holds j_max > 60% after the first tenth"] is None
+    assert result["held"] == len(checks) - 1
+    assert "(not applicable)" in module.report(result)
+    # and 5 critic points 1e-6 apart are one point
+    last["critic_front"] = [(low + 1e-6 * i).tolist() for i in range(5)]
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    assert module.criteria(run)["critic_front_points"] == 1
