@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from tests._common import TINY
+from _common import TINY
 
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
