@@ -31,6 +31,7 @@ FORBIDDEN = {
     "plots": {"algorithms", "training", "apps", "experts"},
     "algorithms": {"training", "apps"},
     "training": {"apps"},
+    "experts": {"algorithms", "training", "apps"},
     "testing": {"algorithms", "training", "apps"},
 }
 #: third-party packages only some modules may import

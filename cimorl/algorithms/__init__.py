@@ -21,13 +21,16 @@ from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig  # isort: skip
 from cimorl.algorithms.cimorl import CIMORL, CIMORLConfig  # isort: skip
 from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig  # isort: skip
 from cimorl.algorithms.momappo_multi import MOMAPPOMulti  # isort: skip
+from cimorl.algorithms.cimorl_mppi import CIMORLMPPI, CIMORLMPPIConfig  # isort: skip
 
 __all__ = [
     "CIMORL",
+    "CIMORLMPPI",
     "MOMAPPO",
     "Algorithm",
     "AlgorithmEntry",
     "CIMORLConfig",
+    "CIMORLMPPIConfig",
     "MOMAPPOConfig",
     "MOMAPPOMulti",
     "ModelConfig",

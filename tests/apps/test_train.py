@@ -46,13 +46,15 @@ def check_run(out: Path, summary: dict) -> None:
     assert all(math.isfinite(v) for row in data["evaluations"] for r in row["returns"] for v in r)
 
 
-@pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo"])
+@pytest.mark.parametrize(
+    "algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo", "cimorl_mppi"]
+)
 def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path):
     summary = train(make_cfg(f"algo={algo}"), tmp_path)
     check_run(tmp_path, summary)
 
 
-@pytest.mark.parametrize("algo", ["cimorl", "momappo"])
+@pytest.mark.parametrize("algo", ["cimorl", "momappo", "cimorl_mppi"])
 def test_attack_defend_runs_with_one_shared_policy(algo, tmp_path):
     cfg = make_cfg(
         "env=attack_defend", f"algo={algo}", "env.options.n_teams=2", "env.options.n_agents=2"
@@ -141,7 +143,8 @@ def _yaml_layers(group: str, name: str) -> dict:
 
 
 @pytest.mark.parametrize(
-    "algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo", "momappo_multi"]
+    "algo",
+    ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo", "momappo_multi", "cimorl_mppi"],
 )
 def test_composition_equals_the_yaml(algo):
     with initialize_config_module("cimorl.conf", version_base="1.3"):
