@@ -28,6 +28,7 @@ def test_every_benchmark_has_a_smoke_run_here():
 SMOKE = {
     "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
+    "experts_latency": ["--quick", "--threads", "1"],
     "train_throughput": ["--preset", "smoke", "--iterations", "1", "--profile"],
     # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
     "quality_run": [
