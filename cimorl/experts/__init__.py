@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
-from cimorl.experts.momppi import MOMPPI, ExpertPolicy, weighted_gaussian
+from cimorl.experts._base import ExpertPolicy, Planner
+from cimorl.experts.momppi import MOMPPI, weighted_gaussian
+from cimorl.experts.monts import MONTS
 
-__all__ = ["MOMPPI", "ExpertPolicy", "weighted_gaussian"]
+__all__ = ["MOMPPI", "MONTS", "ExpertPolicy", "Planner", "weighted_gaussian"]

@@ -16,41 +16,18 @@ scores with ``w`` of the root: the weight ODE is not rolled forward).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.objectives.pareto import ParetoArchive
-from cimorl.objectives.scalarisation import normalised_deviation
 
-__all__ = ["MOMPPI", "ExpertPolicy"]
-
-
-@dataclass
-class ExpertPolicy:
-    """What an expert plans with for one group: an actor on given weights and the vector critic.
-
-    Attributes:
-        acting: observation + ``(group, "weights")`` -> ``(group, "action")`` (sampled in an
-            exploration context): :attr:`CIMORLModules.acting`.
-        critic: observation + weights -> ``(group, "state_value")`` ``[*B, N, K]``.
-        value_key: where the critic writes its values.
-    """
-
-    acting: TensorDictModuleBase
-    critic: TensorDictModuleBase
-    value_key: tuple[str, ...]
-
-    @classmethod
-    def from_modules(cls, modules) -> ExpertPolicy:
-        """From a group's :class:`~cimorl.modules.CIMORLModules`."""
-        return cls(modules.acting, modules.critic, (modules.group, "state_value"))
+__all__ = ["MOMPPI", "weighted_gaussian"]
 
 
-class MOMPPI:
+class MOMPPI(Planner):
     """Multi-objective MPPI on a scenario's pure batched dynamics (Alg. 2).
 
     Args:
@@ -89,6 +66,8 @@ class MOMPPI:
         (torch.Size([2, 5, 2]), torch.Size([2, 5, 2]))
     """
 
+    name = "MOMPPI"
+
     def __init__(
         self,
         scenario,
@@ -102,25 +81,15 @@ class MOMPPI:
         std_floor: float = 0.05,
         max_states: int = 1 << 16,
     ) -> None:
-        groups = tuple(scenario.group_names)
-        if set(policies) != set(groups):
-            raise ValueError(
-                f"MOMPPI: policies for groups {sorted(policies)}, the scenario has {list(groups)}"
-            )
-        for name, value, low in (("samples", samples, 1), ("horizon", horizon, 1)):
-            if int(value) != value or value < low:
-                raise ValueError(f"MOMPPI: {name} must be an integer >= {low}, got {value!r}")
-        if not 0.0 < gamma <= 1.0:
-            raise ValueError(f"MOMPPI: gamma must be in (0, 1], got {gamma}")
+        super().__init__(scenario, policies, archive, gamma)
+        self.samples = self._check_int("samples", samples)
+        self.horizon = self._check_int("horizon", horizon)
         if not temperature > 0.0:  # also rejects NaN
             raise ValueError(f"MOMPPI: temperature must be > 0 (inf allowed), got {temperature}")
         if not std_floor >= 0.0:
             raise ValueError(f"MOMPPI: std_floor must be >= 0, got {std_floor}")
         if max_states < samples:
             raise ValueError(f"MOMPPI: max_states ({max_states}) must be >= samples ({samples})")
-        self.scenario, self.policies, self.archive = scenario, dict(policies), archive
-        self.groups = groups
-        self.samples, self.horizon, self.gamma = int(samples), int(horizon), float(gamma)
         self.temperature, self.std_floor = float(temperature), float(std_floor)
         self.max_states = int(max_states)
 
@@ -134,19 +103,8 @@ class MOMPPI:
             weights: each group's current weights ``[*B, N, K]`` (what its agents act with).
         """
         batch = state.batch_size
-        n, k = self.scenario.group_size, self.scenario.num_objectives
         flat = state.reshape(-1)
-        flat_w = {}
-        for g in self.groups:
-            w = weights.get(g) if g in weights else None
-            if w is None:
-                raise ValueError(f"MOMPPI: missing the weights of group {g!r}")
-            if w.shape != (*batch, n, k):
-                raise ValueError(
-                    f"MOMPPI: weights of group {g!r} have shape {tuple(w.shape)}, expected "
-                    f"{(*batch, n, k)} (the state's batch, agents, objectives)"
-                )
-            flat_w[g] = w.reshape(-1, n, k)
+        flat_w = self.flat_weights(weights, batch)
         envs = flat.shape[0]
         chunk = max(1, self.max_states // self.samples)
         parts = [
@@ -165,7 +123,7 @@ class MOMPPI:
         root, returns, mask = self.rollout(states, w)
         out = {}
         for g in self.groups:
-            scores = self.score(g, w[g], returns[g], mask.get(g))  # [E*T]
+            scores = self.score(w[g], returns[g], mask.get(g))  # [E*T]
             omega = self.importance(scores.view(e, t))  # [E, T]
             actions = root[g].view(e, t, *root[g].shape[1:])  # [E, T, N, dim]
             loc, scale = weighted_gaussian(actions, omega, self.std_floor)
@@ -186,13 +144,13 @@ class MOMPPI:
         """
         sc = self.scenario
         obs = sc.observation_from_state(states)
-        mask = {g: obs[g, "mask"] for g in self.groups if "mask" in obs[g].keys()}
+        mask = self.masks(obs, self.groups)
         returns = {g: None for g in self.groups}
         alive = torch.ones(states.shape, dtype=torch.bool, device=states.device)
         discount, root = 1.0, {}
         with set_exploration_type(ExplorationType.RANDOM):
             for step in range(self.horizon):
-                actions = self._act(obs, weights, "acting")
+                actions = self.act(obs, weights)
                 if step == 0:
                     root = actions
                 new, observed, adjacency, reward = sc.transition(states, actions)
@@ -204,54 +162,11 @@ class MOMPPI:
                 discount *= self.gamma
                 states = new
                 obs = sc.observation_from_state(new, computed=(observed, adjacency))
-            values = self._act(obs, weights, "critic")
+            values = self.values(obs, weights)
         live = alive.view(-1, 1, 1)
         for g in self.groups:
             returns[g] = returns[g] + discount * values[g] * live.to(values[g].dtype)
         return root, returns, mask
-
-    def _act(
-        self, obs: TensorDictBase, weights: dict[str, torch.Tensor], part: str
-    ) -> dict[str, torch.Tensor]:
-        """Every group's clipped actions (``part="acting"``) or critic values (``"critic"``)."""
-        td = obs.select(*self.groups)
-        out = {}
-        for g in self.groups:
-            td.set((g, "weights"), weights[g])
-            policy = self.policies[g]
-            if part == "acting":
-                out[g] = policy.acting(td).get((g, "action")).clamp(-1.0, 1.0)
-            else:
-                out[g] = policy.critic(td).get(policy.value_key)
-        return out
-
-    def score(
-        self,
-        group: str,
-        weights: torch.Tensor,
-        returns: torch.Tensor,
-        mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """``V_max = max_i Σ_j w_ji d_ji`` per sample ``[S]`` with the archive's current bounds."""
-        a = self.archive
-        if not torch.isfinite(a.utopia).all():
-            raise ValueError(
-                "MOMPPI: the archive has no utopia yet (insert value vectors first: the expert "
-                "scores samples by their deviation from it)"
-            )
-        if mask is not None:  # agents out of play weigh nothing
-            weights = weights * mask.unsqueeze(-1).to(weights.dtype)
-        utopia = a.utopia.to(returns.dtype)
-        return normalised_deviation(
-            weights,
-            returns,
-            utopia,
-            nadir=a.deviation_nadir().to(returns.dtype),
-            normalisation=a.normalisation,
-            eps=a.eps,
-            agents=True,
-            reduction="max_sum",
-        )
 
     def importance(self, scores: torch.Tensor) -> torch.Tensor:
         """``softmax(-V_max / λ)`` over the last dim (``λ = inf``: uniform)."""

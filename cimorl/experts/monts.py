@@ -1,0 +1,259 @@
+"""Multi-objective Neural Tree Search (paper Sec. V, Alg. 1): the expert's Gaussian from a tree.
+
+Neural Tree Expansion (Rivière et al.) with the multi-objective node score of Eq. (11): from a
+privileged state, ``T`` simulations each walk ``D`` levels down a search tree. At a node with
+fewer than ``branching`` children a new child is **expanded** by sampling an action from
+``π(z, w)`` and stepping the scenario's pure dynamics; at a fully expanded node the walk
+**selects** the child maximising ``-V_max(Q(n')) + c1 N(n)^c3 / N(n')^c2``. The leaf gets the
+critic's value, and the discounted vector return is **backed up** along the path. The root's
+children, weighted by their visit counts, give the mean and standard deviation of the actions
+that created them: ``expert_loc``, ``expert_scale``.
+
+The tree is preallocated tensors batched over envs, laid out like DeepMind's mctx ``Tree``:
+``visits`` ``[E, M]``, ``children`` ``[E, M, branching]``, the value sums and the edge rewards
+``[E, M, N, K]``, the edge actions ``[E, M, N, dim]`` and the node states a TensorDict
+``[E, M]`` (``M = 1 + T D`` nodes). The Python loops run over simulations and depth, never over
+envs, nodes or children.
+
+Readings of Alg. 1 where it cannot be implemented as printed (``docs/experts.md``):
+
+(a) the selection maximises ``V_max(n') / N(n')`` plus the bonus, but ``V_max`` is a deviation to
+    minimise (Sec. V): the walk maximises ``-V_max`` of the child's *mean* value
+    ``Q(n') = V(n') / N(n')`` (the deviation of a sum of returns is not a mean of deviations);
+(b) ``W(c)`` of GetDistribution is undefined: it is the (joint) action that created root child c;
+(c) Backup adds ``γ^d rw[d]`` for ``i = d..D``: each node on the path accumulates the discounted
+    return through its incoming edge, ``Σ_{i≥d} γ^{i-d} rw_i + γ^{D-d+1} V_φ(leaf)``;
+(d) ``n_i ← n_0`` stands before the simulation loop: every simulation starts at the root;
+(e) TreePolicy returns ``Expand(n)`` after a selection (two levels in one call): the walk moves
+    one level per step — to the selected existing child, whose edge reward is stored — and
+    expands only where a node has fewer than ``branching`` children (a fixed branching factor
+    in place of NTE's progressive widening).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from cimorl.experts._base import ExpertPolicy, Planner
+from cimorl.experts.momppi import weighted_gaussian
+from cimorl.objectives.pareto import ParetoArchive
+
+__all__ = ["MONTS"]
+
+
+class MONTS(Planner):
+    """Multi-objective Neural Tree Search on a scenario's pure batched dynamics (Alg. 1).
+
+    Args:
+        scenario: the scenario core (:class:`~cimorl.envs.Scenario`).
+        policies: one :class:`ExpertPolicy` per TorchRL group; with several groups the tree is
+            joint (all groups act at every node) and a child's score sums the groups' ``V_max``.
+        archive: the Pareto archive whose utopia, nadir and normalisation score the nodes.
+
+    Keyword Args:
+        simulations: ``T``, walks from the root per state.
+        horizon: ``D``, levels per walk.
+        branching: children a node may have before it is fully expanded.
+        gamma: discount of the backed-up returns and of the leaf value.
+        c: ``(c1, c2, c3)`` of the bonus ``c1 N(n)^c3 / N(n')^c2`` (the paper: 1.5, 0.5, 0.75).
+        std_floor: smallest ``expert_scale``.
+        max_states: at most this many tree nodes in memory (envs are chunked).
+
+    Examples:
+        >>> import torch
+        >>> from cimorl.envs import ResourceAssignmentEnv
+        >>> from cimorl.modules import make_resource_modules
+        >>> from cimorl.objectives import ParetoArchive
+        >>> _ = torch.manual_seed(0)
+        >>> env = ResourceAssignmentEnv(num_envs=2, seed=0)
+        >>> m = make_resource_modules(env)
+        >>> archive = ParetoArchive(6)
+        >>> _ = archive.insert(torch.randn(8, 6))
+        >>> expert = MONTS(env.scenario, {"agents": ExpertPolicy.from_modules(m)}, archive,
+        ...                simulations=6, horizon=2, branching=2)
+        >>> out = expert(env.reset()["state"], {"agents": torch.full((2, 5, 6), 1 / 6)})
+        >>> out["agents", "expert_loc"].shape
+        torch.Size([2, 5, 2])
+        >>> expert.last_tree["visits"][:, 0]  # the root: one visit per simulation
+        tensor([6., 6.])
+    """
+
+    name = "MONTS"
+
+    def __init__(
+        self,
+        scenario,
+        policies: Mapping[str, ExpertPolicy],
+        archive: ParetoArchive,
+        *,
+        simulations: int = 16,
+        horizon: int = 5,
+        branching: int = 4,
+        gamma: float = 0.99,
+        c: Sequence[float] = (1.5, 0.5, 0.75),
+        std_floor: float = 0.05,
+        max_states: int = 1 << 17,
+    ) -> None:
+        super().__init__(scenario, policies, archive, gamma)
+        self.simulations = self._check_int("simulations", simulations)
+        self.horizon = self._check_int("horizon", horizon)
+        self.branching = self._check_int("branching", branching)
+        if len(c) != 3 or not all(float(x) >= 0.0 for x in c):
+            raise ValueError(f"MONTS: c must be three numbers >= 0 (c1, c2, c3), got {c!r}")
+        if not std_floor >= 0.0:
+            raise ValueError(f"MONTS: std_floor must be >= 0, got {std_floor}")
+        self.c1, self.c2, self.c3 = (float(x) for x in c)
+        self.std_floor = float(std_floor)
+        self.num_nodes = 1 + self.simulations * self.horizon
+        if max_states < self.num_nodes:
+            raise ValueError(
+                f"MONTS: max_states ({max_states}) must hold one tree of "
+                f"1 + simulations x horizon = {self.num_nodes} nodes"
+            )
+        self.max_states = int(max_states)
+        #: the last chunk's tree (visits, children, ...), for inspection and tests
+        self.last_tree: dict[str, torch.Tensor] = {}
+
+    @torch.no_grad()
+    def __call__(self, state: TensorDictBase, weights: Mapping[str, torch.Tensor]) -> TensorDict:
+        """``{g: {"expert_loc", "expert_scale"}}`` ``[*B, N, dim]`` for every state of ``state``.
+
+        Args:
+            state: privileged states, batch ``[*B]``.
+            weights: each group's current weights ``[*B, N, K]``.
+        """
+        batch = state.batch_size
+        flat = state.reshape(-1)
+        flat_w = self.flat_weights(weights, batch)
+        chunk = max(1, self.max_states // self.num_nodes)
+        parts = [
+            self._search(flat[i : i + chunk], {g: w[i : i + chunk] for g, w in flat_w.items()})
+            for i in range(0, flat.shape[0], chunk)
+        ]
+        out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+        return out.reshape(batch)
+
+    def _search(self, state: TensorDictBase, weights: dict[str, torch.Tensor]) -> TensorDict:
+        """The search from a flat batch of root states ``[E]``."""
+        sc, groups = self.scenario, self.groups
+        e, m, b = state.shape[0], self.num_nodes, self.branching
+        n, k, dim = sc.group_size, sc.num_objectives, sc.dim
+        dev = state.device
+        ar = torch.arange(e, device=dev)
+        nodes = state.unsqueeze(1).expand(e, m).clone()  # [E, M]
+        visits = torch.zeros(e, m, device=dev)
+        children = torch.zeros(e, m, b, dtype=torch.long, device=dev)
+        num_children = torch.zeros(e, m, dtype=torch.long, device=dev)
+        terminal = torch.zeros(e, m, dtype=torch.bool, device=dev)
+        value_sum = {g: torch.zeros(e, m, n, k, device=dev) for g in groups}  # Σ returns via edge
+        edge_reward = {g: torch.zeros(e, m, n, k, device=dev) for g in groups}
+        edge_action = {g: torch.zeros(e, m, n, dim, device=dev) for g in groups}
+        free = torch.ones(e, dtype=torch.long, device=dev)  # next unused node
+        mask = self.masks(sc.observation_from_state(state), groups)  # agents in play at the root
+
+        with set_exploration_type(ExplorationType.RANDOM):
+            for _ in range(self.simulations):
+                node = torch.zeros(e, dtype=torch.long, device=dev)
+                alive = torch.ones(e, dtype=torch.bool, device=dev)
+                path, rewards = [], []
+                for _ in range(self.horizon):
+                    here = nodes[ar, node]  # [E]
+                    obs = sc.observation_from_state(here)
+                    # both moves for every env, kept where they apply (no branch per env)
+                    actions = self.act(obs, weights)
+                    new, _, _, reward = sc.transition(here, actions)
+                    expand = num_children[ar, node] < b
+                    chosen = self._select(node, children, visits, value_sum, weights, mask)
+                    target = torch.where(expand, free, chosen)
+                    ex, slot = ar[expand], free[expand]
+                    nodes[ex, slot] = new[expand]
+                    terminal[ex, slot] = sc.terminated(new)[expand]
+                    for g in groups:
+                        edge_reward[g][ex, slot] = reward[g][expand]
+                        edge_action[g][ex, slot] = actions[g][expand]
+                    parent = node[expand]
+                    children[ex, parent, num_children[ex, parent]] = slot
+                    num_children[ex, parent] += 1
+                    free = free + expand.long()
+                    live = alive.view(-1, 1, 1).to(visits.dtype)
+                    rewards.append({g: edge_reward[g][ar, target] * live for g in groups})
+                    alive = alive & ~terminal[ar, target]
+                    node = target
+                    path.append(node)
+                leaf = self.values(sc.observation_from_state(nodes[ar, node]), weights)
+                live = alive.view(-1, 1, 1).to(visits.dtype)
+                ret = {g: leaf[g] * live for g in groups}
+                for depth in reversed(range(self.horizon)):  # the return through each edge
+                    through = path[depth]
+                    for g in groups:
+                        ret[g] = rewards[depth][g] + self.gamma * ret[g]
+                        value_sum[g][ar, through] += ret[g]
+                    visits[ar, through] += 1.0
+                visits[:, 0] += 1.0
+
+        self.last_tree = {
+            "visits": visits,
+            "children": children,
+            "num_children": num_children,
+            "value_sum": value_sum,
+            "edge_action": edge_action,
+        }
+        return self._distribution(e, ar, visits, children, num_children, edge_action)
+
+    def _select(
+        self,
+        node: torch.Tensor,
+        children: torch.Tensor,
+        visits: torch.Tensor,
+        value_sum: dict[str, torch.Tensor],
+        weights: dict[str, torch.Tensor],
+        mask: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """``argmax_{n'} -V_max(Q(n')) + c1 N(n)^c3 / N(n')^c2`` over ``node``'s children ``[E]``.
+
+        Only meaningful where ``node`` is fully expanded (every child slot is then a real child).
+        """
+        e = node.shape[0]
+        ar = torch.arange(e, device=node.device).unsqueeze(-1)
+        kids = children[ar.squeeze(-1), node]  # [E, b]
+        n_kid = visits[ar, kids].clamp_min(1.0)  # [E, b]
+        deviation = torch.zeros_like(n_kid)
+        for g, w in weights.items():
+            q = value_sum[g][ar, kids] / n_kid[..., None, None]  # [E, b, N, K]
+            mk = mask.get(g)
+            deviation = deviation + self.score(
+                w.unsqueeze(1), q, None if mk is None else mk.unsqueeze(1)
+            )
+        n_here = visits[ar.squeeze(-1), node].clamp_min(1.0).unsqueeze(-1)  # [E, 1]
+        bonus = self.c1 * n_here.pow(self.c3) / n_kid.pow(self.c2)
+        best = (bonus - deviation).argmax(-1, keepdim=True)
+        return kids.gather(-1, best).squeeze(-1)
+
+    def _distribution(
+        self,
+        e: int,
+        ar: torch.Tensor,
+        visits: torch.Tensor,
+        children: torch.Tensor,
+        num_children: torch.Tensor,
+        edge_action: dict[str, torch.Tensor],
+    ) -> TensorDict:
+        """GetDistribution: the root children's actions weighted by their visit counts."""
+        kids = children[:, 0]  # [E, b]
+        real = torch.arange(self.branching, device=kids.device) < num_children[:, 0, None]
+        counts = torch.where(
+            real, visits[ar.unsqueeze(-1), kids], torch.zeros_like(kids, dtype=visits.dtype)
+        )
+        omega = counts / counts.sum(-1, keepdim=True).clamp_min(1.0)  # [E, b]
+        out = {}
+        for g in self.groups:
+            actions = edge_action[g][ar.unsqueeze(-1), kids]  # [E, b, N, dim]
+            loc, scale = weighted_gaussian(actions, omega, self.std_floor)
+            out[g] = TensorDict(
+                {"expert_loc": loc, "expert_scale": scale}, batch_size=(e, loc.shape[1])
+            )
+        return TensorDict(out, batch_size=(e,), device=visits.device)
