@@ -21,17 +21,18 @@ from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig  # isort: skip
 from cimorl.algorithms.cimorl import CIMORL, CIMORLConfig  # isort: skip
 from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig  # isort: skip
 from cimorl.algorithms.momappo_multi import MOMAPPOMulti  # isort: skip
-from cimorl.algorithms.cimorl_mppi import CIMORLMPPI, CIMORLMPPIConfig  # isort: skip
+from cimorl.algorithms.expert import CIMORLExpert, ExpertConfig, MOMAPPOExpert  # isort: skip
 
 __all__ = [
     "CIMORL",
-    "CIMORLMPPI",
     "MOMAPPO",
     "Algorithm",
     "AlgorithmEntry",
     "CIMORLConfig",
-    "CIMORLMPPIConfig",
+    "CIMORLExpert",
+    "ExpertConfig",
     "MOMAPPOConfig",
+    "MOMAPPOExpert",
     "MOMAPPOMulti",
     "ModelConfig",
     "PPOAlgorithm",

@@ -1,4 +1,4 @@
-"""CIMORL-MPPI: the expert annotates every collected frame and its term reaches the policy."""
+"""Expert-trained PPO (CIMORL-MPPI, CIMORL-TS, MOMAPPO-TS): the expert annotates every frame."""
 
 from __future__ import annotations
 
@@ -7,13 +7,22 @@ import torch
 from _common import make_cfg
 from test_ppo_family import build, collect
 
-from cimorl.algorithms import CIMORLMPPI
+from cimorl.algorithms import CIMORLExpert, MOMAPPOExpert
 from cimorl.errors import ConfigError
+from cimorl.experts import MOMPPI, MONTS
+
+KINDS = {
+    "cimorl_mppi": (CIMORLExpert, MOMPPI),
+    "cimorl_ts": (CIMORLExpert, MONTS),
+    "momappo_ts": (MOMAPPOExpert, MONTS),
+}
 
 
-def test_prepare_writes_the_expert_gaussian_for_every_frame_and_the_update_uses_it():
-    cfg, env, algo = build("algo=cimorl_mppi", "algo.expert.samples=4", "algo.expert.horizon=2")
-    assert isinstance(algo, CIMORLMPPI)
+@pytest.mark.parametrize("name", sorted(KINDS))
+def test_prepare_writes_the_expert_gaussian_for_every_frame_and_the_update_uses_it(name):
+    cfg, env, algo = build(f"algo={name}", "algo.expert.samples=4", "algo.expert.horizon=2")
+    cls, expert = KINDS[name]
+    assert isinstance(algo, cls) and isinstance(algo.expert, expert)
     batch = collect(env, algo)  # [2 envs, 10 steps]
     with torch.no_grad():
         algo.prepare(batch)
@@ -27,9 +36,10 @@ def test_prepare_writes_the_expert_gaussian_for_every_frame_and_the_update_uses_
     assert first["loss_expert"] == 0.0 < second["loss_expert"]
 
 
-def test_the_expert_plans_with_the_current_networks():
+@pytest.mark.parametrize("name", ["cimorl_mppi", "cimorl_ts"])
+def test_the_expert_plans_with_the_current_networks(name):
     """Changing the actor changes the expert's plan for the same state and weights."""
-    _, env, algo = build("algo=cimorl_mppi", "algo.expert.samples=4", "algo.expert.horizon=1")
+    _, env, algo = build(f"algo={name}", "algo.expert.samples=4", "algo.expert.horizon=1")
     batch = collect(env, algo)
     with torch.no_grad():
         algo.prepare(batch)
@@ -49,7 +59,14 @@ def test_an_env_without_pure_dynamics_is_refused():
         build("algo=cimorl_mppi", "env=pettingzoo", "env.num_envs=1")
 
 
-def test_the_expert_cannot_be_switched_off():
+@pytest.mark.parametrize("name", sorted(KINDS))
+def test_the_expert_cannot_be_switched_off_or_misconfigured(name):
     with pytest.raises(ConfigError, match="use_expert must be true"):
-        build("algo=cimorl_mppi", "algo.use_expert=false")
-    assert make_cfg("algo=cimorl_mppi").algo.expert.samples >= 1
+        build(f"algo={name}", "algo.use_expert=false")
+    with pytest.raises(ConfigError, match=r"algo.expert.kind must be one of \['mppi', 'monts'\]"):
+        build(f"algo={name}", "algo.expert.kind=cem")
+    with pytest.raises(ConfigError, match=r"algo.expert.c must be \[c1, c2, c3\]"):
+        build(f"algo={name}", "algo.expert.c=[1.0]")
+    with pytest.raises(Exception, match="foo"):
+        build(f"algo={name}", "+algo.expert.foo=1")
+    assert make_cfg(f"algo={name}").algo.expert.samples >= 1

@@ -47,14 +47,23 @@ def check_run(out: Path, summary: dict) -> None:
 
 
 @pytest.mark.parametrize(
-    "algo", ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo", "cimorl_mppi"]
+    "algo",
+    [
+        "cimorl",
+        "cimorl_no_sync",
+        "cimorl_no_clust",
+        "momappo",
+        "cimorl_mppi",
+        "cimorl_ts",
+        "momappo_ts",
+    ],
 )
 def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path):
     summary = train(make_cfg(f"algo={algo}"), tmp_path)
     check_run(tmp_path, summary)
 
 
-@pytest.mark.parametrize("algo", ["cimorl", "momappo", "cimorl_mppi"])
+@pytest.mark.parametrize("algo", ["cimorl", "momappo", "cimorl_mppi", "cimorl_ts"])
 def test_attack_defend_runs_with_one_shared_policy(algo, tmp_path):
     cfg = make_cfg(
         "env=attack_defend", f"algo={algo}", "env.options.n_teams=2", "env.options.n_agents=2"
@@ -137,14 +146,34 @@ def _yaml_layers(group: str, name: str) -> dict:
     for entry in data.get("defaults", []):
         if entry == "_self_" or entry.startswith("/_schema/"):
             continue
-        merged.update(_yaml_layers(group, entry.removesuffix("@_here_")))
-    merged.update({k: v for k, v in data.items() if k != "defaults"})
+        name, _, package = entry.partition("@")
+        layer = _yaml_layers(group, name)
+        _deep_update(merged, layer if package in ("", "_here_") else {package: layer})
+    _deep_update(merged, {k: v for k, v in data.items() if k != "defaults"})
     return merged
+
+
+def _deep_update(into: dict, layer: dict) -> None:
+    """Merge ``layer`` into ``into`` the way Hydra merges config layers (dicts key by key)."""
+    for key, value in layer.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _deep_update(into[key], value)
+        else:
+            into[key] = value
 
 
 @pytest.mark.parametrize(
     "algo",
-    ["cimorl", "cimorl_no_sync", "cimorl_no_clust", "momappo", "momappo_multi", "cimorl_mppi"],
+    [
+        "cimorl",
+        "cimorl_no_sync",
+        "cimorl_no_clust",
+        "momappo",
+        "momappo_multi",
+        "cimorl_mppi",
+        "cimorl_ts",
+        "momappo_ts",
+    ],
 )
 def test_composition_equals_the_yaml(algo):
     with initialize_config_module("cimorl.conf", version_base="1.3"):

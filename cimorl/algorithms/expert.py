@@ -1,0 +1,171 @@
+"""Expert-trained PPO variants (Sec. V): CIMORL-MPPI, CIMORL-TS and MOMAPPO-TS.
+
+The expert (``cimorl.experts``: MOMPPI or MONTS) plans from the privileged ``"state"`` of every
+collected frame in the algorithm's ``prepare``; the loss's expert term (Eq. (12), blended by α*
+decaying 1 -> 0) pulls the policy toward the expert's Gaussian. YAMLs: ``algo=cimorl_mppi``,
+``algo=cimorl_ts``, ``algo=momappo_ts``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+from cimorl._utils import scenario_of
+from cimorl.algorithms.cimorl import CIMORL, CIMORLConfig
+from cimorl.algorithms.config import check_choice, check_range
+from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig
+from cimorl.algorithms.registry import register
+from cimorl.errors import ConfigError
+from cimorl.experts import MOMPPI, MONTS, ExpertPolicy, Planner
+
+__all__ = [
+    "CIMORLExpert",
+    "CIMORLExpertConfig",
+    "ExpertConfig",
+    "MOMAPPOExpert",
+    "MOMAPPOExpertConfig",
+]
+
+
+@dataclass
+class ExpertConfig:
+    """The expert of an expert-trained algorithm (``algo.expert.*``)."""
+
+    kind: str = MISSING  # mppi (MOMPPI, Alg. 2) | monts (MONTS, Alg. 1)
+    samples: int = MISSING  # T: MPPI samples / MONTS simulations per state (the paper: 2000)
+    horizon: int = MISSING  # D: imagined steps (the paper: 25)
+    temperature: float = MISSING  # MPPI: lambda of softmax(-V_max / lambda), deviation units
+    branching: int = MISSING  # MONTS: children per node before it is fully expanded
+    c: list[float] = MISSING  # MONTS: (c1, c2, c3) of the bonus c1 N(n)^c3 / N(n')^c2
+    std_floor: float = MISSING  # smallest expert_scale
+    max_states: int = MISSING  # imagined states (MPPI) / tree nodes (MONTS) in memory at most
+
+    def check(self) -> None:
+        """A ``ValueError`` naming the first bad field (called by the algorithm's config: the
+        schema builds this dataclass with every field still missing)."""
+        check_choice("algo.expert.kind", self.kind, ("mppi", "monts"))
+        check_range("algo.expert.samples", self.samples, 1)
+        check_range("algo.expert.horizon", self.horizon, 1)
+        check_range("algo.expert.temperature", self.temperature, 0.0, low_open=True)
+        check_range("algo.expert.branching", self.branching, 1)
+        if len(self.c) != 3:
+            raise ValueError(f"algo.expert.c must be [c1, c2, c3], got {list(self.c)}")
+        for x in self.c:
+            check_range("algo.expert.c", x, 0.0)
+        check_range("algo.expert.std_floor", self.std_floor, 0.0)
+        need = self.samples if self.kind == "mppi" else 1 + self.samples * self.horizon
+        check_range("algo.expert.max_states", self.max_states, need)
+
+
+def build_expert(
+    config: ExpertConfig, env: EnvBase, modules: dict, archive, gamma: float, owner: str
+) -> Planner:
+    """The configured expert over ``env``'s scenario and each group's modules."""
+    scenario = scenario_of(env)
+    if scenario is None:
+        raise ConfigError(
+            f"algo={owner} plans on a cimorl scenario's pure dynamics; {type(env).__name__} "
+            "has none (a PettingZoo env cannot be branched from a state)"
+        )
+    policies = {g: ExpertPolicy.from_modules(m) for g, m in modules.items()}
+    common = dict(gamma=gamma, std_floor=config.std_floor, max_states=config.max_states)
+    if config.kind == "mppi":
+        return MOMPPI(
+            scenario,
+            policies,
+            archive,
+            samples=config.samples,
+            horizon=config.horizon,
+            temperature=config.temperature,
+            **common,
+        )
+    return MONTS(
+        scenario,
+        policies,
+        archive,
+        simulations=config.samples,
+        horizon=config.horizon,
+        branching=config.branching,
+        c=tuple(config.c),
+        **common,
+    )
+
+
+def _check_expert(config: Any) -> None:
+    config.expert.check()
+    if not config.use_expert:
+        raise ValueError(
+            f"algo.use_expert must be true for {config.name!r}: it trains with its expert "
+            "(use the algorithm without the expert instead)"
+        )
+
+
+class ExpertTrained:
+    """Mixin for a PPO variant: build the expert, and annotate every batch in ``prepare``.
+
+    Planning in ``prepare`` rather than in a collector transform means the expert always plans
+    with the main process's current networks and the utopia this batch just updated (no frozen
+    copy in a collector worker), every frame of the batch is planned in one batched call, and
+    evaluation episodes never run it (``docs/experts.md``).
+    """
+
+    expert: Planner
+
+    def __init__(self, config: Any, env: EnvBase, *args: Any, **kwargs: Any) -> None:
+        super().__init__(config, env, *args, **kwargs)
+        c = self.config
+        self.expert = build_expert(c.expert, env, self.modules, self.archive, c.gamma, c.name)
+
+    def prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        """The base algorithm's preparation, then the expert's Gaussian for every frame."""
+        super().prepare(batch)
+        state = batch.get("state", None)
+        if state is None:
+            raise ValueError(f"{type(self).__name__}: the batch has no privileged 'state'")
+        weights = {g: batch.get(self.losses[g].tensor_keys.weights) for g in self.modules}
+        planned = self.expert(state, weights)
+        for g, loss in self.losses.items():
+            batch.set(loss.tensor_keys.expert_loc, planned[g, "expert_loc"])
+            batch.set(loss.tensor_keys.expert_scale, planned[g, "expert_scale"])
+        return batch
+
+
+@dataclass
+class CIMORLExpertConfig(CIMORLConfig):
+    """CIMORL's options plus the expert's (``use_expert`` must be true)."""
+
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_expert(self)
+
+
+@register("cimorl_expert", CIMORLExpertConfig)
+class CIMORLExpert(ExpertTrained, CIMORL):
+    """CIMORL-MPPI / CIMORL-TS: CIMORL + a privileged expert (``algo.expert.kind``)."""
+
+    config: CIMORLExpertConfig
+
+
+@dataclass
+class MOMAPPOExpertConfig(MOMAPPOConfig):
+    """MOMAPPO's options plus the expert's (``use_expert`` must be true)."""
+
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_expert(self)
+
+
+@register("momappo_expert", MOMAPPOExpertConfig)
+class MOMAPPOExpert(ExpertTrained, MOMAPPO):
+    """MOMAPPO-TS (the paper's baseline; ``kind: mppi`` gives MOMAPPO-MPPI)."""
+
+    config: MOMAPPOExpertConfig

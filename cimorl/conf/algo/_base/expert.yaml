@@ -1,0 +1,9 @@
+# The experts' shared defaults (algo.expert.*): a CPU budget. The paper's training budget
+# (samples 2000, horizon 25) is GPU-sized: docs/benchmarks.md, "Experts".
+samples: 16
+horizon: 5
+temperature: 0.1  # MPPI
+branching: 4  # MONTS
+c: [1.5, 0.5, 0.75]  # MONTS, the paper's c1, c2, c3
+std_floor: 0.05
+max_states: 65536
