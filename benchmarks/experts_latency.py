@@ -1,14 +1,16 @@
-"""Latency of the MOMPPI expert (``cimorl.experts.MOMPPI``) on the resource scenario, 5 agents.
+"""Latency of the experts (``MOMPPI``, ``MONTS``) on the resource scenario, 5 agents.
 
 Prints, with the default CIMORL networks ([32, 32] tanh, F = 32, the resource encoder):
 
-* one centralised team call at the paper's deployment budget (``T`` = 1000 samples, ``D`` = 10
-  steps) for one env, against the paper's 50 ms real-time budget;
-* the training cost per collected frame at the CPU preset of ``algo=cimorl_mppi`` (16 x 5, on a
-  batch of ``--frames`` frames, as ``prepare`` calls it) and at the paper's training budget
-  (2000 x 25, one frame);
-* the reference measured in the same run: the same expert called once per sample in a Python
-  loop (``T`` calls of one sample each, the naive form), at ``--loop-samples`` samples.
+* one centralised team call at the paper's deployment budgets (MPPI 1000 samples x 10 steps,
+  MONTS 50 simulations x 10 levels) for one env, against the paper's 50 ms real-time budget;
+* the training cost per collected frame at the CPU preset of ``algo=cimorl_mppi|cimorl_ts``
+  (16 x 5, on a batch of ``--frames`` frames, as ``prepare`` calls it) and, for MPPI, at the
+  paper's training budget (2000 x 25, one frame);
+* the reference measured in the same run: the same MPPI expert called once per sample in a
+  Python loop (``T`` calls of one sample each, the naive form), at ``--loop-samples`` samples;
+  for MONTS, one env's tree searched alone against the same tree batched over ``--frames``
+  envs (time per env).
 
 Run ``python benchmarks/experts_latency.py [--threads 1] [--quick]``; timings are the best of
 ``--repeats`` calls.
@@ -22,7 +24,7 @@ import time
 import torch
 
 from cimorl.envs import ResourceAssignmentEnv
-from cimorl.experts import MOMPPI, ExpertPolicy
+from cimorl.experts import MOMPPI, MONTS, ExpertPolicy
 from cimorl.modules import make_resource_modules
 from cimorl.objectives import ParetoArchive
 
@@ -51,6 +53,17 @@ def make_expert(env, modules, archive, samples: int, horizon: int) -> MOMPPI:
     )
 
 
+def make_tree(env, modules, archive, simulations: int, horizon: int) -> MONTS:
+    return MONTS(
+        env.scenario,
+        {"agents": ExpertPolicy.from_modules(modules)},
+        archive,
+        simulations=simulations,
+        horizon=horizon,
+        max_states=1 << 20,
+    )
+
+
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -59,11 +72,13 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--deploy", type=int, nargs=2, default=[1000, 10], metavar=("T", "D"))
     parser.add_argument("--train", type=int, nargs=2, default=[16, 5], metavar=("T", "D"))
     parser.add_argument("--paper", type=int, nargs=2, default=[2000, 25], metavar=("T", "D"))
+    parser.add_argument("--tree-deploy", type=int, nargs=2, default=[50, 10], metavar=("T", "D"))
     parser.add_argument("--loop-samples", type=int, default=64)
     parser.add_argument("--quick", action="store_true", help="tiny sizes (a smoke run)")
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.deploy, args.train, args.paper = 4, [8, 2], [4, 2], [8, 2]
+        args.tree_deploy = [4, 2]
         args.loop_samples, args.repeats = 4, 1
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -93,11 +108,23 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         lambda: make_expert(env, modules, archive, t, d)(one, w1), max(1, args.repeats - 1)
     )
     # the reference: one sample per call, in a Python loop (same D as the deployment budget)
-    t, d = args.loop_samples, args.deploy[1]
+    t, d = loop_t, loop_d = args.loop_samples, args.deploy[1]
     single = make_expert(env, modules, archive, 1, d)
     loop = best_time(lambda: [single(one, w1) for _ in range(t)], args.repeats)
     batched = best_time(lambda: make_expert(env, modules, archive, t, d)(one, w1), args.repeats)
     out["loop_over_batched"] = loop / batched
+    t, d = args.tree_deploy
+    out["tree_deploy_ms"] = 1e3 * best_time(
+        lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats
+    )
+    t, d = args.train
+    tree_batch = 1e3 * best_time(
+        lambda: make_tree(env, modules, archive, t, d)(frames, wf), args.repeats
+    )
+    out["tree_train_ms_per_frame"] = tree_batch / args.frames
+    out["tree_single_over_batched"] = (
+        1e3 * best_time(lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats)
+    ) / out["tree_train_ms_per_frame"]
 
     print(f"MOMPPI on resource, {n} agents, {args.threads} thread(s):")
     print(
@@ -114,8 +141,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"{out['paper_budget_ms_per_frame']:.0f} ms per frame"
     )
     print(
-        f"  reference, a Python loop over {t} samples x {d} steps: "
+        f"  reference, a Python loop over {loop_t} samples x {loop_d} steps: "
         f"{out['loop_over_batched']:.1f}x the batched call"
+    )
+    print(
+        f"MONTS: deployment {args.tree_deploy[0]} x {args.tree_deploy[1]}: "
+        f"{out['tree_deploy_ms']:.1f} ms ({out['tree_deploy_ms'] / BUDGET_MS:.2f}x the budget); "
+        f"training preset {args.train[0]} x {args.train[1]}: "
+        f"{out['tree_train_ms_per_frame']:.3f} ms per frame; one env alone: "
+        f"{out['tree_single_over_batched']:.0f}x the batched time per env"
     )
     return out
 

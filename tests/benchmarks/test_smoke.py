@@ -29,6 +29,22 @@ SMOKE = {
     "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
     "experts_latency": ["--quick", "--threads", "1"],
+    # nargs="+" options first, then one-value options, then the overrides
+    "expert_comparison": [
+        "--algos",
+        "cimorl_mppi",
+        "cimorl_ts",
+        "--seeds",
+        "0",
+        "--out",
+        "{tmp}/cmp",
+        "--frames",
+        "40",
+        *TINY[:6],
+        *TINY[7:],
+        "algo.expert.samples=2",
+        "algo.expert.horizon=1",
+    ],
     "train_throughput": ["--preset", "smoke", "--iterations", "1", "--profile"],
     # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
     "quality_run": [
