@@ -28,6 +28,7 @@ class CIMORLConfig(PPOConfig):
     weights_coeff: float = MISSING  # weight of loss_weights
     regret_coeff: float = MISSING  # weight of the regret inside loss_weights
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
+    policy_signal: str = MISSING  # j_max (the paper) | weighted_sum (ablation, CIMORLLoss)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -35,6 +36,7 @@ class CIMORLConfig(PPOConfig):
         check_range("algo.weights_coeff", self.weights_coeff, 0.0)
         check_range("algo.regret_coeff", self.regret_coeff, 0.0)
         check_choice("algo.regret_kind", self.regret_kind, ("selection", "paper"))
+        check_choice("algo.policy_signal", self.policy_signal, ("j_max", "weighted_sum"))
 
 
 @register("cimorl", CIMORLConfig)
@@ -63,6 +65,7 @@ class CIMORL(PPOAlgorithm):
             weights_coeff=c.weights_coeff,
             regret_coeff=c.regret_coeff,
             regret_kind=c.regret_kind,
+            policy_signal=c.policy_signal,
             archive_source=c.archive_source,
             archive_points=c.archive_points,
             **self.loss_kwargs(),

@@ -95,6 +95,10 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             pairwise dominance cheap.
         archive_source: insert the critic values (``"value"``, the paper's ``V^{pi, w}``) or the
             GAE targets (``"value_target"``).
+        policy_signal: ``"j_max"`` (the paper: the team advantage of the worst weighted
+            objective) or ``"weighted_sum"`` (an ablation: ``sum_j sum_i w_ji A_ji / s_i``, every
+            objective's advantage in every sample, as MOMAPPO's linear scalarisation gives it;
+            ``j_max_hist`` is still reported). ``loss_weights`` uses the same team advantage.
         **kwargs: the options of :class:`MultiObjectivePPOLoss` (``clip_epsilon``,
             ``entropy_coeff``, ``critic_coeff``, ``expert_coeff``, ``alpha``, ``use_expert``,
             ``normalize_advantage``, ``loss_critic_type``, ``reduction``).
@@ -171,8 +175,13 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         regret_kind: RegretKind = "selection",
         archive_points: int = ARCHIVE_POINTS,
         archive_source: ArchiveSource = "value",
+        policy_signal: str = "j_max",
         **kwargs: Any,
     ) -> None:
+        if policy_signal not in ("j_max", "weighted_sum"):
+            raise ValueError(
+                f"policy_signal must be 'j_max' or 'weighted_sum', got {policy_signal!r}"
+            )
         if not hasattr(weight_sampler, "get_dist"):
             raise ValueError(
                 "weight_sampler must build the Dirichlet with get_dist(tensordict) (a "
@@ -203,6 +212,7 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         self.regret_kind = regret_kind
         self.archive_points = int(archive_points)
         self.archive_source = archive_source
+        self.policy_signal = policy_signal
         device = self.alpha.device
         self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
         self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
@@ -324,8 +334,11 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             weights, value, utopia, nadir=nadir, normalisation=a.normalisation, eps=a.eps
         )  # [*B]
         advantage = advantage / a.scale().to(value.dtype)  # each objective in deviation units
-        index = j_max[..., None, None].expand(*advantage.shape[:-1], 1)
-        team = advantage.gather(-1, index).squeeze(-1).sum(-1)  # sum_j A_{j, j_max} / s_{j_max}
+        if self.policy_signal == "weighted_sum":  # the ablation: every objective, every sample
+            team = (weights * advantage).sum((-1, -2))  # sum_j sum_i w_ji A_ji / s_i
+        else:
+            index = j_max[..., None, None].expand(*advantage.shape[:-1], 1)
+            team = advantage.gather(-1, index).squeeze(-1).sum(-1)  # sum_j A_{j,j_max} / s_{j_max}
         k = advantage.shape[-1]
         hist = torch.bincount(j_max.reshape(-1), minlength=k).to(value.dtype)
         return team, {"j_max_hist": hist / hist.sum().clamp_min(1)}

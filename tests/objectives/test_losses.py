@@ -385,6 +385,21 @@ def test_cimorl_team_advantage_is_that_of_the_worst_weighted_objective(setup):
     assert not torch.allclose(loss.team_advantage(td), linear_scalarisation(w, a, agents=True))
 
 
+def test_weighted_sum_signal_uses_every_objective_in_deviation_units(setup):
+    """policy_signal="weighted_sum": sum_j sum_i w_ji A_ji / s_i (the ablation of j_max)."""
+    m, td, paper = setup
+    loss = CIMORLLoss.from_modules(m, archive=paper.archive, policy_signal="weighted_sum")
+    w, a = td["agents", "weights"], td["agents", "advantage"]
+    archive = paper.archive
+    scale = archive.utopia - archive.nadir + archive.eps
+    expected = (w * a / scale).sum((-1, -2))
+    torch.testing.assert_close(loss.team_advantage(td), expected)
+    assert not torch.allclose(expected, paper.team_advantage(td))
+    assert "j_max_hist" in loss(td).keys()
+    with pytest.raises(ValueError, match="policy_signal must be 'j_max' or 'weighted_sum'"):
+        CIMORLLoss.from_modules(m, policy_signal="mean")
+
+
 def test_momappo_team_advantage_is_the_linear_scalarisation(setup):
     m, td, _ = setup
     fixed = uniform_simplex(N_ENVS, K, torch.Generator().manual_seed(1))
