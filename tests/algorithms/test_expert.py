@@ -70,3 +70,41 @@ def test_the_expert_cannot_be_switched_off_or_misconfigured(name):
     with pytest.raises(Exception, match="foo"):
         build(f"algo={name}", "+algo.expert.foo=1")
     assert make_cfg(f"algo={name}").algo.expert.samples >= 1
+
+
+def test_privileged_state_never_reaches_the_policy():
+    """The expert reads "state"; the policy must not: poisoning it leaves the actions unchanged."""
+    _, env, algo = build("algo=cimorl_mppi", "algo.expert.samples=4", "algo.expert.horizon=1")
+    batch = collect(env, algo)
+    with torch.no_grad():
+        algo.prepare(batch)
+    m = algo.modules["agents"]
+    clean = batch.clone()
+    poisoned = batch.clone()
+    poisoned["state"] = poisoned["state"].apply(
+        lambda x: torch.full_like(x, float("nan")) if x.is_floating_point() else x + 7
+    )
+    with torch.no_grad():
+        for td in (clean, poisoned):
+            m.acting(td)
+            m.critic(td)
+    for key in (("agents", "loc"), ("agents", "scale"), ("agents", "state_value")):
+        torch.testing.assert_close(poisoned[key], clean[key])
+
+
+def test_a_multi_process_collector_trains_with_the_expert(tmp_path):
+    """Workers collect; the expert plans in the main process with its current networks."""
+    from cimorl.training import Experiment
+
+    cfg = make_cfg(
+        "algo=cimorl_mppi",
+        "algo.expert.samples=2",
+        "algo.expert.horizon=1",
+        "experiment.collector=multi",
+        "experiment.collector_workers=2",
+    )
+    summary = Experiment(cfg, tmp_path).run()
+    assert summary["frames"] == 40
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert "loss_expert" in header
