@@ -43,6 +43,7 @@ class ExpertConfig:
     branching: int = MISSING  # MONTS: children per node before it is fully expanded
     c: list[float] = MISSING  # MONTS: (c1, c2, c3) of the bonus c1 N(n)^c3 / N(n')^c2
     std_floor: float = MISSING  # smallest expert_scale
+    risk: float = MISSING  # p of the risk-sensitive V_max (several groups only; the paper: 0.5)
     max_states: int = MISSING  # imagined states (MPPI) / tree nodes (MONTS) in memory at most
 
     def check(self) -> None:
@@ -58,6 +59,7 @@ class ExpertConfig:
         for x in self.c:
             check_range("algo.expert.c", x, 0.0)
         check_range("algo.expert.std_floor", self.std_floor, 0.0)
+        check_range("algo.expert.risk", self.risk, 0.0)
         need = self.samples if self.kind == "mppi" else 1 + self.samples * self.horizon
         check_range("algo.expert.max_states", self.max_states, need)
 
@@ -73,7 +75,9 @@ def build_expert(
             "has none (a PettingZoo env cannot be branched from a state)"
         )
     policies = {g: ExpertPolicy.from_modules(m) for g, m in modules.items()}
-    common = dict(gamma=gamma, std_floor=config.std_floor, max_states=config.max_states)
+    common = dict(
+        gamma=gamma, std_floor=config.std_floor, max_states=config.max_states, risk=config.risk
+    )
     if config.kind == "mppi":
         return MOMPPI(
             scenario,

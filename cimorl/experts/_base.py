@@ -45,6 +45,9 @@ class Planner:
         archive: the Pareto archive whose utopia, nadir and normalisation score the plans (read
             at every call: a planner always plans with the current ones).
         gamma: discount of the imagined returns and of the leaf value.
+        risk: the conservatism ``p`` of the risk-sensitive ``V_max`` (Appendix, adversarial
+            scenarios): with several groups each group's score adds ``p`` times the opponents'
+            deviation from their nominal values (:meth:`team_scores`); no effect with one group.
     """
 
     name = "planner"
@@ -55,6 +58,7 @@ class Planner:
         policies: Mapping[str, ExpertPolicy],
         archive: ParetoArchive,
         gamma: float,
+        risk: float = 0.5,
     ) -> None:
         groups = tuple(scenario.group_names)
         if set(policies) != set(groups):
@@ -64,8 +68,15 @@ class Planner:
             )
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"{self.name}: gamma must be in (0, 1], got {gamma}")
+        if not risk >= 0.0:
+            raise ValueError(f"{self.name}: risk must be >= 0, got {risk}")
         self.scenario, self.policies, self.archive = scenario, dict(policies), archive
-        self.groups, self.gamma = groups, float(gamma)
+        self.groups, self.gamma, self.risk = groups, float(gamma), float(risk)
+
+    @property
+    def adversarial(self) -> bool:
+        """Whether scores carry the opponents' term (several groups and ``risk > 0``)."""
+        return len(self.groups) > 1 and self.risk > 0.0
 
     def _check_int(self, name: str, value: int, low: int = 1) -> int:
         if isinstance(value, bool) or int(value) != value or value < low:
@@ -138,6 +149,47 @@ class Planner:
             agents=True,
             reduction="max_sum",
         )
+
+    def team_scores(
+        self,
+        weights: Mapping[str, torch.Tensor],
+        values: Mapping[str, torch.Tensor],
+        nominal: Mapping[str, torch.Tensor] | None = None,
+        masks: Mapping[str, torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Each group's score ``[...]`` of ``[..., N, K]`` values: its ``V_max``, plus, in
+        adversarial scenarios, the Appendix's risk term
+        ``p Σ_{j ∈ opponents} |Σ_i ŵ_i (V_ji - v0_ji) / s_i|``.
+
+        ``ŵ`` is the mean weight of the group's agents in play (the opponents' preference is
+        read from the team's own, as the Appendix does), ``v0`` the opponents' nominal values
+        (the critic's at the root of the search) and ``s`` the archive's deviation scale, so the
+        term is in the deviation's units (the printed formula leaves it in raw units, beside a
+        normalised ``V_max``).
+        """
+        masks = {} if masks is None else masks
+        out = {}
+        for g in self.groups:
+            mask = masks.get(g)
+            score = self.score(weights[g], values[g], mask)
+            if self.adversarial and nominal is not None:
+                w = weights[g]
+                if mask is not None:
+                    m = mask.unsqueeze(-1).to(w.dtype)
+                    w_hat = (w * m).sum(-2) / m.sum(-2).clamp_min(1.0)
+                else:
+                    w_hat = w.mean(-2)  # [..., K]
+                scale = self.archive.scale().to(w.dtype)
+                for h in self.groups:
+                    if h == g:
+                        continue
+                    gap = (values[h] - nominal[h]) / scale  # [..., N_h, K]
+                    term = (gap * w_hat.unsqueeze(-2)).sum(-1).abs()  # [..., N_h]
+                    if masks.get(h) is not None:
+                        term = term * masks[h].to(term.dtype)
+                    score = score + self.risk * term.sum(-1)
+            out[g] = score
+        return out
 
     @staticmethod
     def masks(obs: TensorDictBase, groups: tuple[str, ...]) -> dict[str, torch.Tensor]:

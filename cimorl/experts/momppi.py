@@ -47,6 +47,7 @@ class MOMPPI(Planner):
         std_floor: smallest ``expert_scale``.
         max_states: at most this many imagined states per batched step (envs are chunked, never
             samples), which bounds the memory.
+        risk: ``p`` of the risk-sensitive score with several groups (:meth:`Planner.team_scores`).
 
     Examples:
         >>> import torch
@@ -80,8 +81,9 @@ class MOMPPI(Planner):
         temperature: float = 0.1,
         std_floor: float = 0.05,
         max_states: int = 1 << 16,
+        risk: float = 0.5,
     ) -> None:
-        super().__init__(scenario, policies, archive, gamma)
+        super().__init__(scenario, policies, archive, gamma, risk)
         self.samples = self._check_int("samples", samples)
         self.horizon = self._check_int("horizon", horizon)
         if not temperature > 0.0:  # also rejects NaN
@@ -120,11 +122,15 @@ class MOMPPI(Planner):
         index = torch.arange(e, device=state.device).repeat_interleave(t)  # [E*T]
         states = state[index]
         w = {g: x[index] for g, x in weights.items()}  # [E*T, N, K]
+        nominal = None
+        if self.adversarial:  # the opponents' values at the root, once per env
+            v0 = self.values(self.scenario.observation_from_state(state), weights)
+            nominal = {g: v[index] for g, v in v0.items()}
         root, returns, mask = self.rollout(states, w)
+        scores = self.team_scores(w, returns, nominal, mask)  # {g: [E*T]}
         out = {}
         for g in self.groups:
-            scores = self.score(w[g], returns[g], mask.get(g))  # [E*T]
-            omega = self.importance(scores.view(e, t))  # [E, T]
+            omega = self.importance(scores[g].view(e, t))  # [E, T]
             actions = root[g].view(e, t, *root[g].shape[1:])  # [E, T, N, dim]
             loc, scale = weighted_gaussian(actions, omega, self.std_floor)
             out[g] = TensorDict(

@@ -62,6 +62,8 @@ class MONTS(Planner):
         c: ``(c1, c2, c3)`` of the bonus ``c1 N(n)^c3 / N(n')^c2`` (the paper: 1.5, 0.5, 0.75).
         std_floor: smallest ``expert_scale``.
         max_states: at most this many tree nodes in memory (envs are chunked).
+        risk: ``p`` of the risk-sensitive score with several groups (:meth:`Planner.team_scores`):
+            each group's part of a child's score adds it.
 
     Examples:
         >>> import torch
@@ -97,8 +99,9 @@ class MONTS(Planner):
         c: Sequence[float] = (1.5, 0.5, 0.75),
         std_floor: float = 0.05,
         max_states: int = 1 << 17,
+        risk: float = 0.5,
     ) -> None:
-        super().__init__(scenario, policies, archive, gamma)
+        super().__init__(scenario, policies, archive, gamma, risk)
         self.simulations = self._check_int("simulations", simulations)
         self.horizon = self._check_int("horizon", horizon)
         self.branching = self._check_int("branching", branching)
@@ -153,7 +156,9 @@ class MONTS(Planner):
         edge_reward = {g: torch.zeros(e, m, n, k, device=dev) for g in groups}
         edge_action = {g: torch.zeros(e, m, n, dim, device=dev) for g in groups}
         free = torch.ones(e, dtype=torch.long, device=dev)  # next unused node
-        mask = self.masks(sc.observation_from_state(state), groups)  # agents in play at the root
+        root_obs = sc.observation_from_state(state)
+        mask = self.masks(root_obs, groups)  # agents in play at the root
+        nominal = self.values(root_obs, weights) if self.adversarial else None  # v0 per group
 
         with set_exploration_type(ExplorationType.RANDOM):
             for _ in range(self.simulations):
@@ -167,7 +172,7 @@ class MONTS(Planner):
                     actions = self.act(obs, weights)
                     new, _, _, reward = sc.transition(here, actions)
                     expand = num_children[ar, node] < b
-                    chosen = self._select(node, children, visits, value_sum, weights, mask)
+                    chosen = self._select(node, children, visits, value_sum, weights, mask, nominal)
                     target = torch.where(expand, free, chosen)
                     ex, slot = ar[expand], free[expand]
                     nodes[ex, slot] = new[expand]
@@ -212,22 +217,25 @@ class MONTS(Planner):
         value_sum: dict[str, torch.Tensor],
         weights: dict[str, torch.Tensor],
         mask: dict[str, torch.Tensor],
+        nominal: dict[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """``argmax_{n'} -V_max(Q(n')) + c1 N(n)^c3 / N(n')^c2`` over ``node``'s children ``[E]``.
 
-        Only meaningful where ``node`` is fully expanded (every child slot is then a real child).
+        ``V_max`` sums the groups' :meth:`Planner.team_scores`. Only meaningful where ``node`` is
+        fully expanded (every child slot is then a real child).
         """
         e = node.shape[0]
         ar = torch.arange(e, device=node.device).unsqueeze(-1)
         kids = children[ar.squeeze(-1), node]  # [E, b]
         n_kid = visits[ar, kids].clamp_min(1.0)  # [E, b]
-        deviation = torch.zeros_like(n_kid)
-        for g, w in weights.items():
-            q = value_sum[g][ar, kids] / n_kid[..., None, None]  # [E, b, N, K]
-            mk = mask.get(g)
-            deviation = deviation + self.score(
-                w.unsqueeze(1), q, None if mk is None else mk.unsqueeze(1)
-            )
+        q = {g: value_sum[g][ar, kids] / n_kid[..., None, None] for g in self.groups}
+        scores = self.team_scores(
+            {g: w.unsqueeze(1) for g, w in weights.items()},  # [E, 1, N, K]
+            q,  # [E, b, N, K]
+            None if nominal is None else {g: v.unsqueeze(1) for g, v in nominal.items()},
+            {g: mk.unsqueeze(1) for g, mk in mask.items()},
+        )
+        deviation = sum(scores.values())  # [E, b]
         n_here = visits[ar.squeeze(-1), node].clamp_min(1.0).unsqueeze(-1)  # [E, 1]
         bonus = self.c1 * n_here.pow(self.c3) / n_kid.pow(self.c2)
         best = (bonus - deviation).argmax(-1, keepdim=True)

@@ -222,3 +222,43 @@ def test_bad_inputs_are_named():
     for bad in ({"samples": 0}, {"horizon": 1.5}, {"temperature": 0.0}, {"gamma": 1.5}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MOMPPI(sc, {"agents": noisy_policy()}, archive(), **bad)
+
+
+def test_the_risk_term_follows_the_appendix_with_several_groups():
+    """score_a = V_max_a + p sum_{j in b} |sum_i w_hat_i (V_bji - v0_bji) / s_i|, and back."""
+    from types import SimpleNamespace
+
+    from cimorl.experts import Planner
+
+    sc = SimpleNamespace(group_names=("a", "b"))
+    a = archive(0.3, -0.5)
+    gen = torch.Generator().manual_seed(0)
+    w = {g: torch.distributions.Dirichlet(torch.ones(2)).sample((4, 3)) for g in "ab"}
+    v = {g: torch.randn(4, 3, 2, generator=gen) for g in "ab"}
+    v0 = {g: torch.randn(4, 3, 2, generator=gen) for g in "ab"}
+    calm = Planner(sc, {"a": None, "b": None}, a, 0.9, risk=0.0).team_scores(w, v, v0)
+    risky = Planner(sc, {"a": None, "b": None}, a, 0.9, risk=0.5).team_scores(w, v, v0)
+    scale = a.scale()
+    for g, h in (("a", "b"), ("b", "a")):
+        plain = Planner(sc, {"a": None, "b": None}, a, 0.9).score(w[g], v[g])
+        torch.testing.assert_close(calm[g], plain)
+        w_hat = w[g].mean(-2)  # [4, K]
+        penalty = torch.tensor(
+            [
+                sum(
+                    abs(
+                        sum(
+                            float(w_hat[e, i] * (v[h][e, j, i] - v0[h][e, j, i]) / scale[i])
+                            for i in range(2)
+                        )
+                    )
+                    for j in range(3)
+                )
+                for e in range(4)
+            ]
+        )
+        torch.testing.assert_close(risky[g], plain + 0.5 * penalty)
+    # one group: the risk term never applies
+    solo = Planner(SimpleNamespace(group_names=("a",)), {"a": None}, a, 0.9, risk=0.5)
+    assert not solo.adversarial
+    torch.testing.assert_close(solo.team_scores(w, v, v0)["a"], calm["a"])

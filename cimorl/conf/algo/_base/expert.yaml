@@ -6,4 +6,6 @@ temperature: 0.1  # MPPI
 branching: 4  # MONTS
 c: [1.5, 0.5, 0.75]  # MONTS, the paper's c1, c2, c3
 std_floor: 0.05
+# p of the risk-sensitive V_max with several teams (Appendix, attacker-defender)
+risk: 0.5
 max_states: 65536
