@@ -28,7 +28,9 @@ class CIMORLConfig(PPOConfig):
     weights_coeff: float = MISSING  # weight of loss_weights
     regret_coeff: float = MISSING  # weight of the regret inside loss_weights
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
-    policy_signal: str = MISSING  # j_max (the paper) | weighted_sum (ablation, CIMORLLoss)
+    # j_max (the paper) | weighted_sum (ablation, CIMORLLoss); a default because it came after
+    # the first checkpoints, which then still load
+    policy_signal: str = "j_max"
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -37,6 +37,15 @@ def test_a_policy_loads_onto_another_team_size_without_touching_the_global_rng(c
     assert algo.critic_values(env.reset(), weights).shape == (2, 6)
 
 
+def test_a_checkpoint_from_before_policy_signal_still_loads(checkpoint):
+    """Fields added to a config after checkpoints exist take their paper default."""
+    state = load_checkpoint(checkpoint)
+    del state["config"]["algo"]["policy_signal"]
+    algo = load_policy(state)
+    assert algo.config.policy_signal == "j_max"
+    assert algo.losses["agents"].policy_signal == "j_max"
+
+
 def test_a_policy_for_other_objectives_is_refused(checkpoint):
     env = ResourceAssignmentEnv(num_envs=1, seed=0, n_agents=3, n_consumers=2)  # K = 4, not 6
     with pytest.raises(ConfigError, match="do not fit this env"):
