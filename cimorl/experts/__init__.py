@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from cimorl.experts._base import ExpertPolicy, Planner
+from cimorl.experts.actor import ExpertActor
 from cimorl.experts.momppi import MOMPPI, weighted_gaussian
 from cimorl.experts.monts import MONTS
 
-__all__ = ["MOMPPI", "MONTS", "ExpertPolicy", "Planner", "weighted_gaussian"]
+__all__ = ["MOMPPI", "MONTS", "ExpertActor", "ExpertPolicy", "Planner", "weighted_gaussian"]

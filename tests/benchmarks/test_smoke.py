@@ -29,6 +29,17 @@ SMOKE = {
     "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
     "experts_latency": ["--quick", "--threads", "1"],
+    # {ckpt}: a TINY run's checkpoint (test_expert_control_compares_policy_and_expert)
+    "expert_control": [
+        "--checkpoint",
+        "{ckpt}",
+        "--weights",
+        "2",
+        "--samples",
+        "2",
+        "--horizon",
+        "1",
+    ],
     # nargs="+" options first, then one-value options, then the overrides
     "expert_comparison": [
         "--algos",
@@ -60,7 +71,7 @@ SMOKE = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(set(SMOKE) - {"quality_run"}))  # that one: below
+@pytest.mark.parametrize("name", sorted(set(SMOKE) - {"quality_run", "expert_control"}))
 def test_benchmark_runs(name, capsys, tmp_path):
     import torch
 
@@ -133,3 +144,16 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     last["critic_front"] = [(low + 1e-6 * i).tolist() for i in range(5)]
     (run / "metrics.json").write_text(json.dumps(metrics))
     assert module.criteria(run)["critic_front_points"] == 1
+
+
+def test_expert_control_compares_policy_and_expert(tmp_path, capsys):
+    from _common import make_cfg
+
+    from cimorl.training import train
+
+    train(make_cfg(), tmp_path / "run")
+    args = [a.format(ckpt=tmp_path / "run" / "checkpoint.pt") for a in SMOKE["expert_control"]]
+    out = _load("expert_control").main(args)
+    assert set(out) == {"policy", "expert (mppi)"}
+    assert len(out["policy"]["normalised_mean"]) == 6
+    assert "expert minus policy" in capsys.readouterr().out
