@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from omegaconf import MISSING
 from tensordict import TensorDictBase
@@ -28,9 +28,9 @@ class CIMORLConfig(PPOConfig):
     weights_coeff: float = MISSING  # weight of loss_weights
     regret_coeff: float = MISSING  # weight of the regret inside loss_weights
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
-    # j_max (the paper) | weighted_sum (ablation, CIMORLLoss); a default because it came after
-    # the first checkpoints, which then still load
-    policy_signal: str = "j_max"
+    policy_signal: str = MISSING  # weighted_sum | j_max (the paper), see CIMORLLoss
+    #: values of fields added after checkpoints were written: what those runs used (to_config)
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {"policy_signal": "j_max"}
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -78,6 +78,9 @@ def to_config(config_cls: type, config: Any) -> Any:
     """A config dataclass instance from a dataclass, a ``DictConfig`` or a mapping, validated.
 
     Missing fields, unknown fields and values of the wrong type raise ``ConfigError`` naming them.
+    A field named in the class's ``LEGACY_DEFAULTS`` (fields added after checkpoints were written)
+    takes that value when the mapping lacks it, so older checkpoints' configs still load; the
+    schema itself keeps the field ``MISSING``, so composition always takes the YAML's value.
     """
     if isinstance(config, config_cls):
         return config
@@ -88,6 +91,9 @@ def to_config(config_cls: type, config: Any) -> Any:
         if isinstance(config, Mapping)
         else config
     )
+    if isinstance(data, dict):
+        for key, value in getattr(config_cls, "LEGACY_DEFAULTS", {}).items():
+            data.setdefault(key, value)
     try:
         merged = OmegaConf.merge(OmegaConf.structured(config_cls), data)
         return OmegaConf.to_object(merged)  # runs the dataclass's own checks (__post_init__)

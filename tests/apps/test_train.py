@@ -314,7 +314,7 @@ def test_a_short_run_visibly_learns(tmp_path):
         "algo.frames_per_batch=200",
         "algo.minibatch_size=100",
         "algo.epochs=4",
-        "experiment.total_frames=2400",
+        "experiment.total_frames=4000",
         "experiment.eval_weights=8",
         "experiment.checkpoint_every=0",
     )

@@ -9,6 +9,9 @@ weight_mode: full
 weights_coeff: 1.0
 regret_coeff: 1.0
 regret_kind: selection
-# the policy's advantage: j_max (the paper: the worst weighted objective's) or weighted_sum
-# (an ablation: every objective's, weighted; docs/objectives.md)
-policy_signal: j_max
+# the policy's advantage: weighted_sum (every objective's range-scaled advantage, weighted by the
+# agent's weights) or j_max (the paper, Sec. V: the worst weighted objective's only). With j_max
+# CIMORL learnt no front (quality runs, two seeds: EU -0.38 / -0.73, collision -3.0 / -4.3);
+# with weighted_sum it learnt deliveries and collision (EU +0.026 / +0.022, collision +0.8 / +0.1;
+# docs/benchmarks.md, "Learning quality"). algo.policy_signal=j_max gives the paper's form.
+policy_signal: weighted_sum
