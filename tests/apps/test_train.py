@@ -18,6 +18,8 @@ from cimorl.errors import ConfigError
 from cimorl.training import Experiment, make_env_factory, train
 
 CONF = Path(__file__).resolve().parents[2] / "cimorl" / "conf"
+#: every algorithm option (a new YAML in conf/algo is covered without editing this file)
+ALGOS = sorted(p.stem for p in (CONF / "algo").glob("*.yaml"))
 
 
 def check_run(out: Path, summary: dict) -> None:
@@ -46,20 +48,13 @@ def check_run(out: Path, summary: dict) -> None:
     assert all(math.isfinite(v) for row in data["evaluations"] for r in row["returns"] for v in r)
 
 
-@pytest.mark.parametrize(
-    "algo",
-    [
-        "cimorl",
-        "cimorl_no_sync",
-        "cimorl_no_clust",
-        "momappo",
-        "cimorl_mppi",
-        "cimorl_ts",
-        "momappo_ts",
-    ],
-)
+#: what an algorithm needs on TINY's two iterations
+NEEDS = {"momappo_multi": ["algo.num_policy_weights=2"]}  # one iteration per policy
+
+
+@pytest.mark.parametrize("algo", ALGOS)
 def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path):
-    summary = train(make_cfg(f"algo={algo}"), tmp_path)
+    summary = train(make_cfg(f"algo={algo}", *NEEDS.get(algo, [])), tmp_path)
     check_run(tmp_path, summary)
 
 
@@ -162,19 +157,7 @@ def _deep_update(into: dict, layer: dict) -> None:
             into[key] = value
 
 
-@pytest.mark.parametrize(
-    "algo",
-    [
-        "cimorl",
-        "cimorl_no_sync",
-        "cimorl_no_clust",
-        "momappo",
-        "momappo_multi",
-        "cimorl_mppi",
-        "cimorl_ts",
-        "momappo_ts",
-    ],
-)
+@pytest.mark.parametrize("algo", ALGOS)
 def test_composition_equals_the_yaml(algo):
     with initialize_config_module("cimorl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"algo={algo}"])
