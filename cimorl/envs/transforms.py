@@ -24,9 +24,18 @@ __all__ = ["EpisodeWeights", "FixedWeights", "FullAdjacency"]
 
 
 class _GroupTransform(Transform):
-    """Writes one entry ``(*group, name)`` per group; the groups come from the parent env."""
+    """Writes one entry ``(*group, name)`` per group; the groups come from the parent env.
+
+    A subclass sets ``_name`` and defines ``_entry_spec(shape, n, device)``, the spec of one
+    group's entry (checked when the subclass is defined).
+    """
 
     _name: str = ""
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if not callable(getattr(cls, "_entry_spec", None)):
+            raise TypeError(f"{cls.__name__} must define _entry_spec(shape, n, device)")
 
     def __init__(self, out_keys: Sequence[NestedKey] | None = None) -> None:
         super().__init__()
@@ -103,9 +112,6 @@ class _GroupTransform(Transform):
         copy = super().clone()
         copy.__dict__["_targets"] = None
         return copy
-
-    def _entry_spec(self, shape: tuple[int, ...], n: int, device):
-        raise NotImplementedError
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = tuple(self.parent.batch_size)

@@ -146,3 +146,12 @@ def test_fixed_weights_every_group_and_explicit_keys():
     )
     out = both.reset(TensorDict(batch_size=[2]))
     assert torch.equal(out["team_0", "weights"], out["team_1", "weights"])
+
+
+def test_a_group_transform_without_an_entry_spec_is_refused_at_definition():
+    from cimorl.envs.transforms import _GroupTransform
+
+    with pytest.raises(TypeError, match="must define _entry_spec"):
+
+        class Bare(_GroupTransform):
+            _name = "bare"
