@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from cimorl.objectives.pareto import ParetoArchive
@@ -77,6 +77,32 @@ class Planner:
     def adversarial(self) -> bool:
         """Whether scores carry the opponents' term (several groups and ``risk > 0``)."""
         return len(self.groups) > 1 and self.risk > 0.0
+
+    #: imagined states (or tree nodes) one env costs; subclasses set it, chunks keep max_states
+    per_env: int = 1
+    max_states: int = 1 << 16
+
+    @torch.no_grad()
+    def __call__(self, state: TensorDictBase, weights: Mapping[str, torch.Tensor]) -> TensorDict:
+        """``{g: {"expert_loc", "expert_scale"}}`` ``[*B, N, dim]`` for every state of ``state``.
+
+        Envs are planned in chunks of ``max_states // per_env`` (never splitting one env's plan)
+        by the subclass's ``_plan(state [E], weights {g: [E, N, K]})``.
+
+        Args:
+            state: privileged states, batch ``[*B]``.
+            weights: each group's current weights ``[*B, N, K]`` (what its agents act with).
+        """
+        batch = state.batch_size
+        flat = state.reshape(-1)
+        flat_w = self.flat_weights(weights, batch)
+        chunk = max(1, self.max_states // self.per_env)
+        parts = [
+            self._plan(flat[i : i + chunk], {g: w[i : i + chunk] for g, w in flat_w.items()})
+            for i in range(0, flat.shape[0], chunk)
+        ]
+        out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+        return out.reshape(batch)
 
     def _check_int(self, name: str, value: int, low: int = 1) -> int:
         if isinstance(value, bool) or int(value) != value or value < low:

@@ -94,28 +94,9 @@ class MOMPPI(Planner):
             raise ValueError(f"MOMPPI: max_states ({max_states}) must be >= samples ({samples})")
         self.temperature, self.std_floor = float(temperature), float(std_floor)
         self.max_states = int(max_states)
+        self.per_env = self.samples
 
     # ---------------------------------------------------------------- the expert
-    @torch.no_grad()
-    def __call__(self, state: TensorDictBase, weights: Mapping[str, torch.Tensor]) -> TensorDict:
-        """``{g: {"expert_loc", "expert_scale"}}`` ``[*B, N, dim]`` for every state of ``state``.
-
-        Args:
-            state: privileged states, batch ``[*B]``.
-            weights: each group's current weights ``[*B, N, K]`` (what its agents act with).
-        """
-        batch = state.batch_size
-        flat = state.reshape(-1)
-        flat_w = self.flat_weights(weights, batch)
-        envs = flat.shape[0]
-        chunk = max(1, self.max_states // self.samples)
-        parts = [
-            self._plan(flat[i : i + chunk], {g: w[i : i + chunk] for g, w in flat_w.items()})
-            for i in range(0, envs, chunk)
-        ]
-        out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
-        return out.reshape(batch)
-
     def _plan(self, state: TensorDictBase, weights: dict[str, torch.Tensor]) -> TensorDict:
         """:meth:`__call__` on a flat batch ``[E]``."""
         e, t = state.shape[0], self.samples

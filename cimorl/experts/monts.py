@@ -118,29 +118,11 @@ class MONTS(Planner):
                 f"1 + simulations x horizon = {self.num_nodes} nodes"
             )
         self.max_states = int(max_states)
+        self.per_env = self.num_nodes
         #: the last chunk's tree (visits, children, ...), for inspection and tests
         self.last_tree: dict[str, torch.Tensor] = {}
 
-    @torch.no_grad()
-    def __call__(self, state: TensorDictBase, weights: Mapping[str, torch.Tensor]) -> TensorDict:
-        """``{g: {"expert_loc", "expert_scale"}}`` ``[*B, N, dim]`` for every state of ``state``.
-
-        Args:
-            state: privileged states, batch ``[*B]``.
-            weights: each group's current weights ``[*B, N, K]``.
-        """
-        batch = state.batch_size
-        flat = state.reshape(-1)
-        flat_w = self.flat_weights(weights, batch)
-        chunk = max(1, self.max_states // self.num_nodes)
-        parts = [
-            self._search(flat[i : i + chunk], {g: w[i : i + chunk] for g, w in flat_w.items()})
-            for i in range(0, flat.shape[0], chunk)
-        ]
-        out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
-        return out.reshape(batch)
-
-    def _search(self, state: TensorDictBase, weights: dict[str, torch.Tensor]) -> TensorDict:
+    def _plan(self, state: TensorDictBase, weights: dict[str, torch.Tensor]) -> TensorDict:
         """The search from a flat batch of root states ``[E]``."""
         sc, groups = self.scenario, self.groups
         e, m, b = state.shape[0], self.num_nodes, self.branching
