@@ -13,6 +13,7 @@ from cimorl.envs.discrete import (
     compass_directions,
     compass_reference,
 )
+from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkStartupError, MAVLinkSwarmEnv
 from cimorl.envs.pettingzoo_env import MOPettingZooWrapper, ScenarioParallelEnv
 from cimorl.envs.pettingzoo_factory import make_pettingzoo_env
 from cimorl.envs.resource import (
@@ -25,6 +26,7 @@ from cimorl.envs.torchrl_env import ScenarioEnv
 from cimorl.envs.transforms import EpisodeWeights, FixedWeights, FullAdjacency
 
 __all__ = [
+    "ArenaBox",
     "AttackDefendConfig",
     "AttackDefendEnv",
     "AttackDefendParallelEnv",
@@ -35,6 +37,9 @@ __all__ = [
     "FixedWeights",
     "FullAdjacency",
     "LeafSpec",
+    "MAVLinkConfig",
+    "MAVLinkStartupError",
+    "MAVLinkSwarmEnv",
     "MOPettingZooWrapper",
     "PDDynamics",
     "ResourceAssignmentConfig",

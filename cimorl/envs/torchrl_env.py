@@ -9,7 +9,7 @@ from torchrl.envs import EnvBase
 
 from cimorl.envs._common import LeafSpec, Scenario
 
-__all__ = ["ScenarioEnv"]
+__all__ = ["ScenarioEnv", "scenario_specs"]
 
 
 def _leaf_spec(leaf: LeafSpec, shape: tuple[int, ...], device) -> Bounded | Unbounded | Binary:
@@ -31,6 +31,54 @@ def _nested_spec(leaves: dict[str, LeafSpec], prefix: tuple[int, ...], device) -
                 spec[key[:depth]] = Composite(shape=prefix, device=device)
         spec[key] = _leaf_spec(leaf, (*prefix, *leaf.shape), device)
     return spec
+
+
+def scenario_specs(
+    scenario: Scenario, batch: tuple[int, ...], device
+) -> tuple[Composite, Composite, Composite, Composite]:
+    """The observation, action, reward and done specs of ``scenario``'s faces with batch ``batch``.
+
+    Shared by every TorchRL face of a scenario (batched simulation ``[num_envs]``, a MAVLink swarm
+    ``[]``), so that a policy trained on one runs on the other.
+    """
+    sc, b, dev = scenario, tuple(batch), device
+    n, k, d = sc.group_size, sc.num_objectives, sc.dim
+    obs, act, rew = (
+        Composite(shape=b, device=dev),
+        Composite(shape=b, device=dev),
+        Composite(shape=b, device=dev),
+    )
+    # a throwaway generator: building an env must not draw from torch's global RNG
+    probe = sc.reset((1,), torch.Generator(device=dev).manual_seed(0), device=dev)
+    has_mask = sc.agent_mask(probe) is not None
+    for g in sc.group_names:
+        group_obs = Composite(
+            observation=_nested_spec(sc.observation_leaves, (*b, n), dev),
+            adjacency=Binary(n=n, shape=(*b, n, n), dtype=torch.bool, device=dev),
+            shape=(*b, n),
+            device=dev,
+        )
+        if has_mask:
+            group_obs["mask"] = Binary(n=n, shape=(*b, n), dtype=torch.bool, device=dev)
+        obs[g] = group_obs
+        act[g] = Composite(
+            action=Bounded(-1.0, 1.0, shape=(*b, n, d), dtype=torch.float32, device=dev),
+            shape=(*b, n),
+            device=dev,
+        )
+        rew[g] = Composite(
+            reward=Unbounded(shape=(*b, n, k), device=dev), shape=(*b, n), device=dev
+        )
+    obs["state"] = _nested_spec(sc.state_leaves, b, dev)
+    done = Composite(
+        {
+            key: Categorical(2, shape=(*b, 1), dtype=torch.bool, device=dev)
+            for key in ("done", "terminated", "truncated")
+        },
+        shape=b,
+        device=dev,
+    )
+    return obs, act, rew, done
 
 
 class ScenarioEnv(EnvBase):
@@ -82,46 +130,8 @@ class ScenarioEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
-        sc, b, dev = self.scenario, (self.num_envs,), self.device
-        n, k, d = sc.group_size, sc.num_objectives, sc.dim
-        obs, act, rew = (
-            Composite(shape=b, device=dev),
-            Composite(shape=b, device=dev),
-            Composite(shape=b, device=dev),
-        )
-        # a throwaway generator: building an env must not draw from torch's global RNG
-        probe = sc.reset((1,), torch.Generator(device=dev).manual_seed(0), device=dev)
-        has_mask = sc.agent_mask(probe) is not None
-        for g in sc.group_names:
-            group_obs = Composite(
-                observation=_nested_spec(sc.observation_leaves, (*b, n), dev),
-                adjacency=Binary(n=n, shape=(*b, n, n), dtype=torch.bool, device=dev),
-                shape=(*b, n),
-                device=dev,
-            )
-            if has_mask:
-                group_obs["mask"] = Binary(n=n, shape=(*b, n), dtype=torch.bool, device=dev)
-            obs[g] = group_obs
-            act[g] = Composite(
-                action=Bounded(-1.0, 1.0, shape=(*b, n, d), dtype=torch.float32, device=dev),
-                shape=(*b, n),
-                device=dev,
-            )
-            rew[g] = Composite(
-                reward=Unbounded(shape=(*b, n, k), device=dev), shape=(*b, n), device=dev
-            )
-        obs["state"] = _nested_spec(sc.state_leaves, b, dev)
-        self.observation_spec = obs
-        self.action_spec = act
-        self.reward_spec = rew
-        self.done_spec = Composite(
-            {
-                key: Categorical(2, shape=(*b, 1), dtype=torch.bool, device=dev)
-                for key in ("done", "terminated", "truncated")
-            },
-            shape=b,
-            device=dev,
-        )
+        specs = scenario_specs(self.scenario, (self.num_envs,), self.device)
+        self.observation_spec, self.action_spec, self.reward_spec, self.done_spec = specs
 
     @property
     def group_map(self) -> dict[str, list[str]]:

@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import random
 import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,7 +37,7 @@ import torch
 
 from cimorl.envs import PDDynamics
 
-__all__ = ["FAULTS", "SimulatedSwarm", "VehicleState", "main"]
+__all__ = ["FAULTS", "SimulatedSwarm", "VehicleState", "free_ports", "main"]
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing (pymavlink reads it at import)
 
@@ -44,6 +46,26 @@ FAULTS = ("drop", "delay", "garbage", "freeze", "silent", "no_ack")
 #: ArduCopter's custom modes (the ones a swarm uses)
 MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 _GUIDED = (MODES["GUIDED"],)
+
+
+def free_ports(count: int, host: str = "127.0.0.1", tries: int = 200) -> int:
+    """A base port with ``count`` consecutive free UDP ports on ``host`` (bound and released)."""
+    rng = random.Random()
+    for _ in range(tries):
+        base = rng.randint(20000, 60000 - count)
+        socks = []
+        try:
+            for i in range(count):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(sock)
+                sock.bind((host, base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for sock in socks:
+                sock.close()
+    raise RuntimeError(f"no {count} consecutive free UDP ports on {host} after {tries} tries")
 
 
 def _mavlink():
@@ -220,21 +242,22 @@ class SimulatedSwarm:
             while self._history and self._history[0][0] < now - lag:
                 self._history.pop(0)
 
-    def _delayed(self, now: float, lag: float) -> tuple[torch.Tensor, torch.Tensor]:
-        for t, pos, vel in reversed(self._history):
-            if t <= now - lag:
-                return pos, vel
-        return self._history[0][1], self._history[0][2]
+    def _delayed(self, now: float, lag: float) -> tuple[float, torch.Tensor, torch.Tensor]:
+        """The sample taken ``lag`` seconds ago: (its time, positions, velocities)."""
+        for sample in reversed(self._history):
+            if sample[0] <= now - lag:
+                return sample
+        return self._history[0]
 
     def _telemetry(self, now: float) -> None:
         with self._lock:
             for i, (link, s) in enumerate(zip(self._links, self.states, strict=True)):
                 if self._active(s, "drop", now):
                     continue
-                pos, vel = self.pos, self.vel
+                taken, pos, vel = now, self.pos, self.vel
                 if self._active(s, "delay", now) and self._history:
-                    pos, vel = self._delayed(now, s.lag)
-                ms = self._ms(now)
+                    taken, pos, vel = self._delayed(now, s.lag)
+                ms = self._ms(taken)  # the time the sample was taken, as autopilots stamp it
                 if self._active(s, "freeze", now):
                     s.frozen_ms = ms if s.frozen_ms is None else s.frozen_ms
                     ms = s.frozen_ms

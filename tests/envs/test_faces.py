@@ -3,7 +3,9 @@
 A new env class joins by adding ONE line to ``FACES``: a factory ``(num_envs, seed) -> env``
 returning a TorchRL ``EnvBase`` (batched or not) or a PettingZoo ``ParallelEnv`` (wrapped here by
 ``MOPettingZooWrapper(..., use_mask=True)``; ``parallel_api_test`` runs on it too). Capabilities
-are read from the env: partial resets need a batch, branching needs a ``"state"`` observation.
+are read from the env: partial resets need a batch, branching needs a ``"state"`` observation,
+bit-identical replays need ``deterministic`` (real-time vehicles have ``deterministic = False``).
+Every env built here is closed after its test.
 """
 
 from __future__ import annotations
@@ -26,6 +28,27 @@ from cimorl.envs import (
 )
 from cimorl.testing import assert_tensordicts_equal, seeded_actions
 
+OPENED: list = []
+
+
+@pytest.fixture(autouse=True)
+def _close_envs():
+    yield
+    while OPENED:
+        OPENED.pop().close()
+
+
+def mavlink_face(seed: int) -> EnvBase:
+    """The resource scenario flown by simulated MAVLink vehicles (real UDP, real time)."""
+    pytest.importorskip("pymavlink")
+    from cimorl.envs.mavlink import MAVLinkConfig, MAVLinkSwarmEnv
+
+    config = MAVLinkConfig(start_tolerance=5.0)  # start where the vehicles are: no flight time
+    return MAVLinkSwarmEnv.with_simulator(
+        "resource", seed=seed, config=config, n_agents=3, n_consumers=2, max_steps=12
+    )
+
+
 SMALL_AD = dict(n_teams=3, n_agents=2, destroy_radius=0.3, home_distance=0.4, home_radius=0.1)
 
 # fmt: off
@@ -37,6 +60,7 @@ FACES = [
     pytest.param(lambda n, seed: ResourceAssignmentParallelEnv(n_agents=3, max_steps=12), id="resource-pettingzoo"),
     pytest.param(lambda n, seed: AttackDefendParallelEnv(max_steps=12, **SMALL_AD), id="attack-defend-pettingzoo"),
     pytest.param(lambda n, seed: BeaconEnv(num_envs=n, seed=seed, max_steps=12), id="toy-beacons"),
+    pytest.param(lambda n, seed: mavlink_face(seed), id="mavlink-resource"),
 ]
 # fmt: on
 NUM_ENVS = 4
@@ -47,7 +71,13 @@ def torchrl_env(factory, seed: int = 0, num_envs: int = NUM_ENVS) -> EnvBase:
     env = factory(num_envs, seed)
     if isinstance(env, ParallelEnv):
         env = MOPettingZooWrapper(env, use_mask=True, seed=seed)
+    OPENED.append(env)
     return env
+
+
+def require_determinism(env: EnvBase) -> None:
+    if not getattr(env, "deterministic", True):
+        pytest.skip(f"{type(env).__name__} runs in real time: rollouts are not bit-identical")
 
 
 def rollout(env: EnvBase, steps: int, seed: int, td: TensorDict | None = None) -> list[TensorDict]:
@@ -90,6 +120,7 @@ def test_reset_and_step_outputs_match_the_specs(factory):
 
 @pytest.mark.parametrize("factory", FACES)
 def test_same_seed_same_rollout_other_seed_other_rollout(factory):
+    require_determinism(torchrl_env(factory))
     a, b, c = (rollout(torchrl_env(factory, seed), 4, seed=7) for seed in (3, 3, 4))
     for x, y in zip(a, b, strict=True):
         assert_tensordicts_equal(x, y, "same seed")
@@ -99,9 +130,10 @@ def test_same_seed_same_rollout_other_seed_other_rollout(factory):
 
 @pytest.mark.parametrize("factory", FACES)
 def test_partial_reset_leaves_the_other_envs_untouched(factory):
-    env, twin = torchrl_env(factory), torchrl_env(factory)
+    env = torchrl_env(factory)
     if not env.batch_size:
         pytest.skip("an unbatched env has no partial reset")
+    twin = torchrl_env(factory)
     gen_a, gen_b = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     td_a, td_b = env.reset(), twin.reset()
     for _ in range(3):
@@ -134,6 +166,7 @@ def test_partial_reset_leaves_the_other_envs_untouched(factory):
 @pytest.mark.parametrize("factory", FACES)
 def test_reset_from_a_state_reproduces_the_continuation(factory):
     env = torchrl_env(factory)
+    require_determinism(env)
     if "state" not in env.full_observation_spec.keys():
         pytest.skip("no privileged state to branch from")
     first = rollout(env, 2, seed=1)
@@ -150,5 +183,6 @@ def test_reset_from_a_state_reproduces_the_continuation(factory):
 def test_pettingzoo_api(factory):
     env = factory(NUM_ENVS, 0)
     if not isinstance(env, ParallelEnv):
+        OPENED.append(env)
         pytest.skip("not a PettingZoo face")
     parallel_api_test(env, num_cycles=30)

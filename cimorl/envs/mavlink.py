@@ -1,0 +1,919 @@
+"""Real vehicles over MAVLink: a TorchRL face of a scenario whose motion is measured, not simulated.
+
+:class:`MAVLinkSwarmEnv` has the keys and specs of the simulated scenario it mirrors (batch
+``[]``), so a policy trained in simulation acts on it unchanged. Per step (20 Hz by default) it
+sends each vehicle a ``SET_POSITION_TARGET_LOCAL_NED`` position setpoint from the action, waits
+for the next tick of a monotonic clock, reads every vehicle's latest ``LOCAL_POSITION_NED`` and
+builds observations and rewards with the scenario's own :meth:`~cimorl.envs._common.Scenario.events`
+and :meth:`~cimorl.envs._common.Scenario.outputs` on the measured positions.
+
+Axes: the arena is the scenario's normalised box ``[-1, 1]^dim``; :class:`ArenaBox` maps arena
+``x`` to north, ``y`` to east and (3-D) ``z`` to up, ``metres = center + scale * arena``; a 2-D
+arena flies at the centre's altitude. Vehicle ``v`` is agent ``v % n`` of group ``v // n``.
+
+Failsafes (each logged as an event and counted in :attr:`MAVLinkSwarmEnv.counters`; none raises):
+
+* telemetry older than ``stale_after`` s → that vehicle holds its last measured position;
+* no message at all for ``link_lost_after`` s → hold, then after ``land_after`` more seconds a
+  ``MAV_CMD_NAV_LAND`` is sent (repeated until acknowledged) and the vehicle leaves the mission;
+* setpoints outside the geofence (default: the arena box) are clamped to it;
+* two vehicles closer than ``safety_radius`` m whose setpoints would bring them closer → both hold;
+* a NaN / inf action → that vehicle holds; an agent the scenario takes out of play holds;
+* malformed (``BAD_DATA``), unknown (``UNKNOWN_*``), foreign (another system id) and
+  out-of-order (non-increasing ``time_boot_ms``) messages are ignored and counted.
+
+Holding = a position setpoint at the vehicle's last measured position. Every step reports
+``(group, "holding")`` and ``(group, "telemetry_age")`` per agent and ``"overrun"`` (the step
+missed its tick). Telemetry age uses the vehicle's clock: ``now - (offset + time_boot_ms)``, the
+offset being the smallest ``receive time - time_boot_ms`` seen (no TIMESYNC).
+
+The I/O loops over vehicles (one socket each); the maths (mapping, failsafes, pair distances,
+observations) is batched.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Unbounded
+from torchrl.envs import EnvBase
+
+from cimorl.envs._common import Scenario, pairwise_distance
+from cimorl.envs.flight_log import FlightLog
+from cimorl.envs.torchrl_env import scenario_specs
+
+__all__ = [
+    "POSITION_ONLY",
+    "ArenaBox",
+    "MAVLinkConfig",
+    "MAVLinkStartupError",
+    "MAVLinkSwarmEnv",
+    "VehicleLink",
+]
+
+os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing (pymavlink reads it at import)
+
+#: SET_POSITION_TARGET_LOCAL_NED type mask: use x, y, z; ignore velocity, acceleration, yaw, rate
+POSITION_ONLY = 0b0000_1101_1111_1000
+#: the scenario names the env knows (``scenario=``), as (module, scenario class, config class)
+SCENARIOS = {
+    "resource": (
+        "cimorl.envs.resource",
+        "ResourceAssignmentScenario",
+        "ResourceAssignmentConfig",
+    ),
+    "attack_defend": ("cimorl.envs.attack_defend", "AttackDefendScenario", "AttackDefendConfig"),
+}
+
+
+def _mavutil():
+    from pymavlink import mavutil
+
+    return mavutil
+
+
+class MAVLinkStartupError(RuntimeError):
+    """A vehicle was not ready: no heartbeat, a command refused or not acknowledged."""
+
+
+@dataclass(frozen=True)
+class ArenaBox:
+    """The map between the normalised arena ``[-1, 1]^dim`` and NED metres.
+
+    ``north = center[0] + scale * x``, ``east = center[1] + scale * y``, and in 3-D
+    ``down = center[2] - scale * z`` (arena z is up); 2-D arenas fly at ``down = center[2]``.
+    """
+
+    center: tuple[float, float, float] = (0.0, 0.0, -10.0)
+    scale: float = 10.0
+
+    def __post_init__(self) -> None:
+        if len(self.center) != 3 or not all(math.isfinite(c) for c in self.center):
+            raise ValueError(f"ArenaBox.center must be 3 finite NED metres, got {self.center}")
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"ArenaBox.scale must be a finite number > 0, got {self.scale}")
+        if self.center[2] >= 0:
+            raise ValueError(
+                f"ArenaBox.center[2] = {self.center[2]} is not above the ground (NED down must be "
+                "< 0: altitude = -down)"
+            )
+
+    def to_ned(self, pos: torch.Tensor) -> torch.Tensor:
+        """``[..., dim]`` arena positions → ``[..., 3]`` NED metres (float64)."""
+        c = torch.tensor(self.center, dtype=torch.float64)
+        pos = pos.double()
+        ned = c.expand(*pos.shape[:-1], 3).clone()
+        ned[..., :2] += self.scale * pos[..., :2]
+        if pos.shape[-1] == 3:
+            ned[..., 2] -= self.scale * pos[..., 2]
+        return ned
+
+    def from_ned(self, ned: torch.Tensor, dim: int, velocity: bool = False) -> torch.Tensor:
+        """``[..., 3]`` NED metres (or m/s with ``velocity``) → ``[..., dim]`` arena units."""
+        c = torch.zeros(3, dtype=torch.float64) if velocity else torch.tensor(self.center).double()
+        rel = (ned.double() - c) / self.scale
+        rel[..., 2] = -rel[..., 2]
+        return rel[..., :dim]
+
+    def bounds(self, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The arena box in NED metres ``(low [3], high [3])`` (2-D: a flat box at the altitude)."""
+        corners = self.to_ned(torch.tensor([[-1.0] * dim, [1.0] * dim]))
+        return corners.min(0).values, corners.max(0).values
+
+
+@dataclass(frozen=True)
+class MAVLinkConfig:
+    """Timing, start-up and failsafe settings of :class:`MAVLinkSwarmEnv` (seconds, metres)."""
+
+    rate_hz: float = 20.0  # control rate (the scenario's dt is 1 / 20 s)
+    heartbeat_timeout: float = 5.0  # start-up: every vehicle's first HEARTBEAT within this
+    ack_timeout: float = 1.5  # each COMMAND_LONG acknowledged within this (resent every 0.25 s)
+    custom_mode: int = 4  # the guided mode set at start-up: ArduCopter GUIDED = 4 (PX4 OFFBOARD:
+    # main mode 6 << 16 = 393216, which PX4 accepts only while setpoints stream)
+    takeoff: bool = True  # send MAV_CMD_NAV_TAKEOFF to the arena's altitude after arming
+    start_tolerance: float = 0.05  # reset: every vehicle within this (arena units) of its start
+    start_timeout: float = 10.0  # ... within this many seconds (else an event, not an error)
+    stale_after: float = 0.25  # telemetry older than this: hold
+    link_lost_after: float = 1.0  # no message at all for this long: the link is lost (hold)
+    land_after: float = 2.0  # lost for this much longer: land
+    safety_radius: float = 0.5  # metres: closer pairs closing in hold
+    geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    shutdown: str = "land"  # on close: "land" every vehicle, or "hold" where it is
+
+    def __post_init__(self) -> None:
+        positive = (
+            "rate_hz",
+            "heartbeat_timeout",
+            "ack_timeout",
+            "start_tolerance",
+            "start_timeout",
+            "stale_after",
+            "link_lost_after",
+            "land_after",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"MAVLinkConfig.{name} must be a finite number > 0, got {value!r}")
+        if not (math.isfinite(self.safety_radius) and self.safety_radius >= 0):
+            raise ValueError(f"MAVLinkConfig.safety_radius must be >= 0, got {self.safety_radius}")
+        if self.shutdown not in ("land", "hold"):
+            raise ValueError(
+                f"MAVLinkConfig.shutdown must be 'land' or 'hold', got {self.shutdown!r}"
+            )
+        if self.geofence is not None:
+            low, high = (torch.tensor(b, dtype=torch.float64) for b in self.geofence)
+            if low.shape != (3,) or high.shape != (3,) or not bool((low <= high).all()):
+                raise ValueError(
+                    "MAVLinkConfig.geofence must be ((north, east, down) low, (...) high) with "
+                    f"low <= high, got {self.geofence}"
+                )
+
+
+@dataclass
+class VehicleLink:
+    """One vehicle's MAVLink connection and what has been read from it."""
+
+    index: int
+    connection: str
+    link: Any
+    system: int | None = None  # learnt from the first HEARTBEAT
+    last_message: float | None = None  # monotonic receive time of any valid message
+    boot_ms: int | None = None  # time_boot_ms of the latest accepted LOCAL_POSITION_NED
+    offset: float = math.inf  # min(receive time - time_boot) over accepted samples (s)
+    ned: torch.Tensor = field(
+        default_factory=lambda: torch.full((6,), math.nan, dtype=torch.float64)
+    )
+    acks: dict[int, int] = field(default_factory=dict)  # command -> latest MAV_RESULT
+    armed: bool = False
+    counts: dict[str, int] = field(
+        default_factory=lambda: {"malformed": 0, "unknown": 0, "foreign": 0, "out_of_order": 0}
+    )
+
+    def name(self) -> str:
+        system = f", system {self.system}" if self.system is not None else ""
+        return f"vehicle {self.index} ({self.connection}{system})"
+
+    def poll(self, now: float) -> None:
+        """Read every datagram waiting on the socket; keep the latest position, count the rest."""
+        while True:
+            try:
+                msg = self.link.recv_msg()
+            except (OSError, ValueError):  # a socket error or an unparsable datagram
+                self.counts["malformed"] += 1
+                continue
+            if msg is None:
+                return
+            self._take(msg, now)
+
+    def _take(self, msg, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counts["malformed"] += 1
+            return
+        if kind.startswith("UNKNOWN"):
+            self.counts["unknown"] += 1
+            return
+        source = msg.get_srcSystem()
+        if kind == "HEARTBEAT" and self.system is None and msg.get_srcComponent() == 1:
+            self.system = source
+        if self.system is None:  # nothing is trusted before the vehicle's first heartbeat
+            return
+        if source != self.system:
+            self.counts["foreign"] += 1
+            return
+        self.last_message = now
+        if kind == "HEARTBEAT":
+            m = _mavutil().mavlink
+            self.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif kind == "LOCAL_POSITION_NED":
+            if self.boot_ms is not None and msg.time_boot_ms <= self.boot_ms:
+                self.counts["out_of_order"] += 1
+                return
+            values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            if not all(math.isfinite(v) for v in values):
+                self.counts["malformed"] += 1
+                return
+            self.boot_ms = msg.time_boot_ms
+            self.offset = min(self.offset, now - msg.time_boot_ms / 1000.0)
+            self.ned = torch.tensor(values, dtype=torch.float64)
+        elif kind == "COMMAND_ACK":
+            self.acks[msg.command] = msg.result
+
+    def age(self, now: float) -> float:
+        """Seconds since the latest accepted position sample was taken (inf: none yet)."""
+        if self.boot_ms is None:
+            return math.inf
+        return max(0.0, now - (self.offset + self.boot_ms / 1000.0))
+
+    def command(self, command: int, *params: float, confirmation: int = 0) -> None:
+        """Send a COMMAND_LONG (seven params, missing ones 0) and forget any older ACK of it."""
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.acks.pop(command, None)
+        self.link.mav.command_long_send(self.system or 0, 1, command, confirmation, *p)
+
+    def setpoint(self, ned: Sequence[float], boot_ms: int) -> None:
+        """A position-only SET_POSITION_TARGET_LOCAL_NED."""
+        m = _mavutil().mavlink
+        x, y, z = (float(v) for v in ned)
+        self.link.mav.set_position_target_local_ned_send(
+            boot_ms, self.system or 0, 1, m.MAV_FRAME_LOCAL_NED, POSITION_ONLY,
+            x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        )  # fmt: skip
+
+
+def _scenario(scenario: Scenario | str, options: Mapping[str, Any]) -> Scenario:
+    """The scenario object of ``scenario=`` (an instance, or a name of :data:`SCENARIOS`)."""
+    if isinstance(scenario, Scenario):
+        if options:
+            raise ValueError(
+                f"MAVLinkSwarmEnv: scenario options {sorted(options)} given with a Scenario "
+                "instance; configure the instance instead"
+            )
+        return scenario
+    if scenario not in SCENARIOS:
+        raise ValueError(
+            f"MAVLinkSwarmEnv: unknown scenario {scenario!r}; known: {sorted(SCENARIOS)} "
+            "(or pass a Scenario instance)"
+        )
+    import importlib
+
+    from cimorl.envs._common import config_from_kwargs
+
+    module_name, cls_name, config_name = SCENARIOS[scenario]
+    module = importlib.import_module(module_name)
+    config = config_from_kwargs(getattr(module, config_name), dict(options), "MAVLinkSwarmEnv")
+    return getattr(module, cls_name)(config)
+
+
+class MAVLinkSwarmEnv(EnvBase):
+    """A scenario flown by MAVLink vehicles: the simulated scenario's keys, batch size ``[]``.
+
+    Start-up happens at the first ``reset``: a HEARTBEAT from every vehicle, then
+    ``MAV_CMD_DO_SET_MODE`` (``custom_mode``), arming and (optionally) take-off through
+    COMMAND_LONG, each checked against its COMMAND_ACK; any vehicle that is not ready stops the
+    start-up with a :class:`MAVLinkStartupError` naming it (the vehicles already armed are landed
+    first). Each ``reset`` flies the vehicles to the episode's start (sampled by the scenario, or
+    the ``"state"`` given to ``reset``) and takes the measured positions as the state.
+
+    ``close()`` (also on ``with`` exit) lands every vehicle (``shutdown="hold"``: holds) and
+    closes the sockets; an env built by :meth:`with_simulator` then stops its simulator.
+
+    Args:
+        scenario: a :class:`~cimorl.envs._common.Scenario`, or ``"resource"`` /
+            ``"attack_defend"`` with the scenario's options as keyword arguments.
+        connections: one pymavlink connection string per vehicle (vehicle order: group-major);
+            default ``udpin:{host}:{base_port + v}``.
+        arena: the arena ↔ NED map.
+        config: timing, start-up and failsafe settings.
+        seed: seed of the env's generator (episode starts).
+        log: path of the flight log (JSON lines, :mod:`cimorl.envs.flight_log`), or ``None``.
+        logger: a TorchRL ``Logger``: per-step period, holds and telemetry age as scalars.
+    """
+
+    #: real-time vehicles: two rollouts with the same seed are not bit-identical
+    deterministic = False
+
+    def __init__(
+        self,
+        scenario: Scenario | str = "resource",
+        connections: Sequence[str] | None = None,
+        *,
+        base_port: int = 14550,
+        host: str = "127.0.0.1",
+        arena: ArenaBox | None = None,
+        config: MAVLinkConfig | None = None,
+        seed: int | None = None,
+        log: Path | str | None = None,
+        logger: Any = None,
+        device: torch.device | str = "cpu",
+        **options: Any,
+    ) -> None:
+        super().__init__(batch_size=torch.Size([]), device=device)
+        self.scenario = sc = _scenario(scenario, options)
+        self.arena = arena or ArenaBox()
+        self.config = config or MAVLinkConfig()
+        self._pos_shape = tuple(sc.state_leaves["pos"].shape)  # (..., dim), group-major
+        self.num_vehicles = math.prod(self._pos_shape[:-1])
+        if connections is None:
+            connections = [f"udpin:{host}:{base_port + v}" for v in range(self.num_vehicles)]
+        connections = list(connections)
+        if len(connections) != self.num_vehicles:
+            raise ValueError(
+                f"MAVLinkSwarmEnv: {len(connections)} connection(s) given, the scenario has "
+                f"{self.num_vehicles} agents ({len(sc.group_names)} group(s) x {sc.group_size})"
+            )
+        self.connections = connections
+        low, high = (
+            self.arena.bounds(sc.dim) if self.config.geofence is None else self.config.geofence
+        )
+        self.geofence = (torch.as_tensor(low).double(), torch.as_tensor(high).double())
+        self.period = 1.0 / self.config.rate_hz
+        self._generator = torch.Generator().manual_seed(
+            int(torch.randint(0, 2**62, ())) if seed is None else seed
+        )
+        self._links: list[VehicleLink] = []
+        self._started = False
+        self._state: TensorDict | None = None
+        self._lost_since: list[float | None] = [None] * self.num_vehicles
+        self.out = torch.zeros(
+            self.num_vehicles, dtype=torch.bool
+        )  # landed / landing: no setpoints
+        self._landing_acked = [False] * self.num_vehicles
+        self._next_tick = 0.0
+        self._last_tick: float | None = None
+        self._boot = time.monotonic()
+        self.counters: dict[str, int] = {
+            k: 0
+            for k in ("stale", "link_lost", "land", "geofence", "safety", "nonfinite", "overrun")
+        }
+        self.events: list[dict[str, Any]] = []
+        self._ignored: dict[str, int] = {}  # message counts of closed links
+        self._flags: dict[str, torch.Tensor] = {}  # per-vehicle failsafe flags of the last step
+        self.periods: list[float] = []  # measured tick-to-tick periods (s)
+        self.simulator = None  # set by with_simulator
+        self.logger = logger
+        self._log = None
+        if log is not None:
+            self._log = FlightLog(
+                log,
+                {
+                    "scenario": type(sc).__name__,
+                    "scenario_config": _config_dict(sc),
+                    "connections": connections,
+                    "arena": asdict(self.arena),
+                    "config": asdict(self.config),
+                    "objectives": list(sc.objective_names),
+                },
+            )
+        self._make_specs()
+        self._connect()  # ports bound now: nothing the vehicles send from here on is lost
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def with_simulator(
+        cls, scenario: Scenario | str = "resource", *, seed: int = 0, **kwargs: Any
+    ) -> MAVLinkSwarmEnv:
+        """An env flying a :class:`~cimorl.sim.mavlink_vehicle.SimulatedSwarm` on free loopback
+        ports, its vehicles hovering at the first episode's start (``close`` stops it too)."""
+        from cimorl.sim.mavlink_vehicle import SimulatedSwarm, free_ports
+
+        options = {k: kwargs.pop(k) for k in list(kwargs) if k not in _ENV_KWARGS}
+        sc = _scenario(scenario, options)
+        count = math.prod(sc.state_leaves["pos"].shape[:-1])
+        env = None
+        try:
+            base = free_ports(count)
+            env = cls(sc, seed=seed, base_port=base, **kwargs)
+            first = env.scenario.reset((), _clone(env._generator))
+            start = env.arena.to_ned(first["pos"].reshape(-1, env.scenario.dim))
+            env.simulator = SimulatedSwarm(env.num_vehicles, base, start=start).start()
+        except BaseException:
+            if env is not None:
+                env.close()
+            raise
+        return env
+
+    def _make_specs(self) -> None:
+        obs, act, rew, done = scenario_specs(self.scenario, (), self.device)
+        n = self.scenario.group_size
+        for g in self.scenario.group_names:
+            obs[g, "holding"] = Binary(n=n, shape=(n,), dtype=torch.bool, device=self.device)
+            obs[g, "telemetry_age"] = Unbounded(shape=(n,), device=self.device)
+        obs["overrun"] = Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device)
+        self.observation_spec, self.action_spec, self.reward_spec, self.done_spec = (
+            obs,
+            act,
+            rew,
+            done,
+        )
+
+    @property
+    def state(self) -> TensorDict | None:
+        """The current scenario state (measured positions)."""
+        return self._state
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._generator.manual_seed(seed)
+
+    # ------------------------------------------------------------------ I/O helpers
+    def _ms(self) -> int:
+        return int((time.monotonic() - self._boot) * 1000) % 2**32
+
+    def _poll(self) -> float:
+        now = time.monotonic()
+        for link in self._links:
+            link.poll(now)
+        return now
+
+    def _measured(self) -> torch.Tensor:
+        """``[V, 6]`` latest NED position and velocity of every vehicle."""
+        return torch.stack([link.ned for link in self._links])
+
+    def _event(
+        self, kind: str, vehicle: int | None = None, *, count: bool = True, **detail: Any
+    ) -> None:
+        """Record (and log) one event; ``count``: add it to :attr:`counters` too."""
+        record = {"t": round(time.monotonic() - self._boot, 4), "event": kind, **detail}
+        if vehicle is not None:
+            record["vehicle"] = vehicle
+        self.events.append(record)
+        if count and kind in self.counters:
+            self.counters[kind] += 1
+        if self._log is not None:
+            self._log.write("event", **record)
+
+    def _flag(self, kind: str, mask: torch.Tensor, **detail: torch.Tensor) -> None:
+        """Count ``mask``'s vehicle-steps under ``kind``; log an event where a condition starts
+        (a vehicle that stays stale for 10 steps is one event and 10 counts)."""
+        self.counters[kind] += int(mask.sum())
+        before = self._flags.get(kind)
+        onset = mask if before is None else mask & ~before
+        self._flags[kind] = mask.clone()
+        for v in torch.nonzero(onset).flatten().tolist():
+            values = {k: _plain_value(x[v]) for k, x in detail.items()}
+            self._event(kind, v, count=False, **values)
+
+    def _command_all(self, what: str, command: int, *params: float) -> None:
+        """Send ``command`` to every vehicle and wait for an ACCEPTED ack from each."""
+        m = _mavutil().mavlink
+        pending = set(range(len(self._links)))
+        failed: dict[int, str] = {}
+        deadline = time.monotonic() + self.config.ack_timeout
+        resend = 0.0
+        tries = 0
+        while pending and time.monotonic() < deadline:
+            if time.monotonic() >= resend:
+                for v in pending:
+                    self._links[v].command(command, *params, confirmation=min(tries, 255))
+                tries += 1
+                resend = time.monotonic() + 0.25
+            time.sleep(0.005)
+            self._poll()
+            for v in list(pending):
+                result = self._links[v].acks.get(command)
+                if result is None or result == m.MAV_RESULT_IN_PROGRESS:
+                    continue
+                pending.discard(v)
+                if result != m.MAV_RESULT_ACCEPTED:
+                    name = (
+                        m.enums["MAV_RESULT"][result].name
+                        if result in m.enums["MAV_RESULT"]
+                        else result
+                    )
+                    failed[v] = f"answered {what} with {name}"
+        for v in pending:
+            failed[v] = (
+                f"did not acknowledge {what} (COMMAND_LONG {command}) within "
+                f"{self.config.ack_timeout} s"
+            )
+        if failed:
+            lines = "; ".join(f"{self._links[v].name()} {why}" for v, why in sorted(failed.items()))
+            raise MAVLinkStartupError(f"MAVLinkSwarmEnv start-up: {lines}")
+
+    def _connect(self) -> None:
+        """Open one connection per vehicle (a ``udpin`` one binds its port now)."""
+        mavutil = _mavutil()
+        try:
+            for v, connection in enumerate(self.connections):
+                try:
+                    link = mavutil.mavlink_connection(
+                        connection, source_system=255, dialect="common"
+                    )
+                except Exception as err:
+                    raise MAVLinkStartupError(
+                        f"MAVLinkSwarmEnv: vehicle {v} ({connection}) cannot be opened: {err}"
+                    ) from err
+                self._links.append(VehicleLink(v, connection, link))
+        except BaseException:
+            self._shutdown()
+            raise
+
+    def _start_up(self) -> None:
+        """Connect, wait for every HEARTBEAT, set the mode, arm, take off (ACK-checked)."""
+        m = _mavutil().mavlink
+        if not self._links:
+            self._connect()
+        deadline = time.monotonic() + self.config.heartbeat_timeout
+        while time.monotonic() < deadline:
+            self._poll()
+            if all(link.system is not None for link in self._links):
+                break
+            time.sleep(0.01)
+        silent = [link.name() for link in self._links if link.system is None]
+        if silent:
+            raise MAVLinkStartupError(
+                f"MAVLinkSwarmEnv start-up: no HEARTBEAT within {self.config.heartbeat_timeout} s "
+                f"from {', '.join(silent)}"
+            )
+        flag = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        self._command_all("set mode", m.MAV_CMD_DO_SET_MODE, flag, self.config.custom_mode)
+        self._command_all("arm", m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if self.config.takeoff:
+            altitude = -float(self.arena.center[2])
+            self._command_all("take-off", m.MAV_CMD_NAV_TAKEOFF, *[0.0] * 6, altitude)
+        deadline = time.monotonic() + self.config.heartbeat_timeout
+        while time.monotonic() < deadline and any(link.boot_ms is None for link in self._links):
+            time.sleep(0.01)
+            self._poll()
+        quiet = [link.name() for link in self._links if link.boot_ms is None]
+        if quiet:
+            raise MAVLinkStartupError(
+                f"MAVLinkSwarmEnv start-up: no LOCAL_POSITION_NED from {', '.join(quiet)}"
+            )
+        self._started = True
+        self._event("started", vehicles=self.num_vehicles)
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        sc = self.scenario
+        given = tensordict.get("state", None) if tensordict is not None else None
+        if not self._started:
+            try:
+                self._start_up()
+            except BaseException:
+                self._shutdown()
+                raise
+        if given is not None:
+            sc.validate_state(given, f"{type(self).__name__}.reset")
+            state = given.clone()
+        else:
+            state = sc.reset((), self._generator)
+        state = self._fly_to(state)
+        self._state = state
+        self._next_tick = time.monotonic() + self.period
+        self._last_tick = None
+        if self._log is not None:
+            self._log.write("reset", state=state)
+        holding = ~self._active()
+        return self._output(state, sc.observation_from_state(state), holding, False)
+
+    def _fly_to(self, state: TensorDict) -> TensorDict:
+        """Fly every active vehicle to ``state``'s positions; the state with the measured motion."""
+        dim = self.scenario.dim
+        target = self._fenced(self.arena.to_ned(state["pos"].reshape(-1, dim)))
+        tolerance = self.config.start_tolerance * self.arena.scale
+        deadline = time.monotonic() + self.config.start_timeout
+        while True:
+            self._send(target, self._active())
+            time.sleep(self.period)
+            now = self._poll()
+            ned = self._measured()
+            far = (ned[:, :3] - target).norm(dim=-1) > tolerance
+            if not bool((far & self._active()).any()):
+                break
+            if now > deadline:
+                self._event(
+                    "start_not_reached", vehicles=torch.nonzero(far & self._active()).flatten()
+                )
+                break
+        ned = self._measured()
+        moved = self._arena_motion(ned, state["step_count"])
+        state = state.clone()
+        state["pos"], state["vel"] = moved["pos"], moved["vel"]
+        return state
+
+    def _arena_motion(self, ned: torch.Tensor, step_count: torch.Tensor) -> TensorDict:
+        """``{"pos", "vel", "step_count"}`` in arena units (positions clamped to the arena)."""
+        dim, dtype = self.scenario.dim, self.scenario.state_leaves["pos"].dtype
+        pos = self.arena.from_ned(ned[:, :3], dim).clamp(-1.0, 1.0)
+        vel = self.arena.from_ned(ned[:, 3:], dim, velocity=True)
+        return TensorDict(
+            {
+                "pos": pos.to(dtype).reshape(self._pos_shape),
+                "vel": vel.to(dtype).reshape(self._pos_shape),
+                "step_count": step_count,
+            },
+            batch_size=[],
+        )
+
+    def _active(self) -> torch.Tensor:
+        """``[V]`` bool: vehicles still flying the mission (not landing or lost)."""
+        return ~self.out
+
+    def _fenced(self, ned: torch.Tensor) -> torch.Tensor:
+        low, high = self.geofence
+        return torch.maximum(torch.minimum(ned, high), low)
+
+    def _send(self, ned: torch.Tensor, active: torch.Tensor) -> None:
+        ms = self._ms()
+        for v in torch.nonzero(active).flatten().tolist():
+            self._links[v].setpoint(ned[v].tolist(), ms)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sc = self.scenario
+        prev = self._state
+        if prev is None:
+            raise RuntimeError("step() called before reset()")
+        action = self._actions(tensordict)  # [V, dim], NaN kept for the failsafe
+        now = self._poll()
+        measured = self._measured()  # [V, 6]
+        here = measured[:, :3]
+        hold = self._failsafes(now, action)  # [V] bool, events logged
+        wanted = self.arena.to_ned(torch.nan_to_num(action).clamp(-1.0, 1.0))  # [V, 3]
+        fenced = self._fenced(wanted)
+        outside = (fenced != wanted).any(-1) & ~hold
+        self._flag("geofence", outside, setpoint=wanted)
+        hold |= self._closing_pairs(here, fenced, hold)
+        setpoint = torch.where(hold.unsqueeze(-1), self._fenced(here), fenced)
+        active = self._active()
+        self._send(setpoint, active)
+        overrun = self._wait_for_tick()
+        now = self._poll()
+        ned = self._measured()
+        moved = self._arena_motion(ned, prev["step_count"] + 1)
+        state = sc.events(prev, moved)
+        obs, adj, rew = sc.outputs(prev, state)
+        self._state = state
+        out = sc.observation_from_state(state, computed=(obs, adj))
+        for g in sc.group_names:
+            out.set((g, "reward"), rew[g])
+        held = hold | ~active
+        result = self._output(state, out, held, overrun, now)
+        if self._log is not None:
+            self._log.write(
+                "step",
+                step=int(state["step_count"]),
+                t=round(now - self._boot, 4),
+                period=self.periods[-1] if self.periods else None,
+                overrun=overrun,
+                ned=ned,
+                pos=moved["pos"],
+                vel=moved["vel"],
+                action=action,
+                setpoint=setpoint,
+                holding=held,
+                reward={g: rew[g] for g in sc.group_names},
+            )
+        if self.logger is not None:
+            step = int(state["step_count"])
+            self.logger.log_scalar("mavlink/holding", float(held.sum()), step=step)
+            self.logger.log_scalar(
+                "mavlink/max_telemetry_age", float(self._ages(now).max()), step=step
+            )
+            if self.periods:
+                self.logger.log_scalar("mavlink/period", self.periods[-1], step=step)
+        return result
+
+    def _actions(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Every group's action stacked ``[V, dim]`` (group-major); shapes and dtypes checked."""
+        sc = self.scenario
+        rows = []
+        for g in sc.group_names:
+            action = tensordict.get((g, "action"), None)
+            expected = (sc.group_size, sc.dim)
+            if not isinstance(action, torch.Tensor) or tuple(action.shape) != expected:
+                got = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action)
+                raise ValueError(
+                    f"action {(g, 'action')!r} must be a tensor of shape {expected}, got {got}"
+                )
+            if not action.is_floating_point():
+                raise ValueError(
+                    f"action {(g, 'action')!r} must be floating point, got {action.dtype}"
+                )
+            rows.append(action.detach().double().cpu())
+        return torch.cat(rows, 0)
+
+    def _ages(self, now: float) -> torch.Tensor:
+        return torch.tensor([link.age(now) for link in self._links], dtype=torch.float64)
+
+    def _failsafes(self, now: float, action: torch.Tensor) -> torch.Tensor:
+        """``[V]`` bool: who holds this step for stale telemetry, a lost link or a bad action;
+        lands the vehicles lost for too long."""
+        cfg = self.config
+        m = _mavutil().mavlink
+        ages = self._ages(now)
+        silent = torch.tensor(
+            [now - (link.last_message or -math.inf) for link in self._links], dtype=torch.float64
+        )
+        lost = silent > cfg.link_lost_after
+        stale = (ages > cfg.stale_after) & ~lost
+        nonfinite = ~torch.isfinite(action).all(-1)
+        mask = self.scenario.agent_mask(self._state)
+        if mask is None:
+            in_play = torch.ones(self.num_vehicles, dtype=torch.bool)
+        else:
+            in_play = torch.cat([mask[g].reshape(-1) for g in self.scenario.group_names])
+        active = self._active()
+        self._flag("stale", stale & active, age=ages)
+        self._flag("nonfinite", nonfinite & active)
+        for v in range(self.num_vehicles):
+            if not lost[v]:
+                if self._lost_since[v] is not None:
+                    self._event("link_back", v)
+                self._lost_since[v] = None
+                continue
+            if self._lost_since[v] is None:
+                self._lost_since[v] = now
+                self._event("link_lost", v, silent=round(float(silent[v]), 4))
+            if now - self._lost_since[v] > cfg.land_after and not self._landing_acked[v]:
+                link = self._links[v]
+                if not self.out[v]:
+                    self.out[v] = True
+                    self._event("land", v, after=round(now - self._lost_since[v], 4))
+                link.command(m.MAV_CMD_NAV_LAND)
+        for v in torch.nonzero(self.out).flatten().tolist():  # resend land until acknowledged
+            link = self._links[v]
+            if link.acks.get(m.MAV_CMD_NAV_LAND) == m.MAV_RESULT_ACCEPTED:
+                self._landing_acked[v] = True
+            elif not lost[v]:
+                link.command(m.MAV_CMD_NAV_LAND)
+        return stale | lost | nonfinite | ~in_play
+
+    def _closing_pairs(
+        self, here: torch.Tensor, setpoint: torch.Tensor, hold: torch.Tensor
+    ) -> torch.Tensor:
+        """``[V]`` bool: vehicles in a pair closer than the safety radius whose setpoints close in."""
+        if self.config.safety_radius <= 0 or self.num_vehicles < 2:
+            return torch.zeros(self.num_vehicles, dtype=torch.bool)
+        goal = torch.where(hold.unsqueeze(-1), here, setpoint)
+        now_d = pairwise_distance(here)  # [V, V]
+        next_d = pairwise_distance(goal)
+        eye = torch.eye(self.num_vehicles, dtype=torch.bool)
+        close = (now_d < self.config.safety_radius) & (next_d < now_d) & ~eye
+        close &= self._active().unsqueeze(0) & self._active().unsqueeze(1)
+        flagged = close.any(-1)
+        for v in torch.nonzero(flagged).flatten().tolist():
+            others = torch.nonzero(close[v]).flatten().tolist()
+            self._event(
+                "safety", v, too_close=others, distance=round(float(now_d[v, others].min()), 4)
+            )
+        return flagged
+
+    def _wait_for_tick(self) -> bool:
+        """Sleep until the next tick of the ``rate_hz`` grid; ``True`` if it was already missed."""
+        now = time.monotonic()
+        overrun = now > self._next_tick
+        if overrun:
+            missed = math.floor((now - self._next_tick) / self.period) + 1
+            self._event("overrun", late=round(now - self._next_tick, 4), missed=missed)
+            self._next_tick += missed * self.period
+            tick = now
+        else:
+            time.sleep(self._next_tick - now)
+            tick = time.monotonic()  # when it actually woke (its jitter is measured)
+            self._next_tick += self.period
+        if self._last_tick is not None:
+            self.periods.append(tick - self._last_tick)
+        self._last_tick = tick
+        return overrun
+
+    def _output(
+        self,
+        state: TensorDict,
+        out: TensorDict,
+        holding: torch.Tensor,
+        overrun: bool,
+        now: float | None = None,
+    ) -> TensorDict:
+        """``out`` with the per-agent status keys; the episode ends when no vehicle flies."""
+        n = self.scenario.group_size
+        ages = self._ages(time.monotonic() if now is None else now).float()
+        for i, g in enumerate(self.scenario.group_names):
+            out.set((g, "holding"), holding[i * n : (i + 1) * n].clone())
+            out.set((g, "telemetry_age"), ages[i * n : (i + 1) * n].clone())
+        out.set("overrun", torch.tensor([overrun]))
+        if bool(self.out.all()):
+            out.set("terminated", torch.ones(1, dtype=torch.bool))
+            out.set("done", torch.ones(1, dtype=torch.bool))
+        return out
+
+    # ------------------------------------------------------------------ shut-down
+    def _shutdown(self) -> None:
+        """Land (or hold) every vehicle, close every socket; never raises."""
+        m = _mavutil().mavlink if self._links else None
+        try:
+            if m is not None:
+                if self.config.shutdown == "land":
+                    deadline = time.monotonic() + self.config.ack_timeout
+                    pending = set(range(len(self._links)))
+                    resend = 0.0
+                    while pending and time.monotonic() < deadline:
+                        if time.monotonic() >= resend:
+                            for v in pending:
+                                if self._links[v].system is not None:
+                                    self._links[v].command(m.MAV_CMD_NAV_LAND)
+                            resend = time.monotonic() + 0.25
+                        time.sleep(0.005)
+                        self._poll()
+                        pending = {
+                            v
+                            for v in pending
+                            if self._links[v].acks.get(m.MAV_CMD_NAV_LAND) is None
+                        }
+                    self._event("shutdown", action="land", unacknowledged=sorted(pending))
+                else:
+                    self._poll()
+                    ned = self._measured()
+                    known = torch.isfinite(ned[:, :3]).all(-1)
+                    self._send(self._fenced(torch.nan_to_num(ned[:, :3])), known)
+                    self._event("shutdown", action="hold")
+        except Exception as err:  # the sockets are closed below whatever happened
+            self._event("shutdown_error", error=repr(err))
+        finally:
+            for link in self._links:
+                for k, c in link.counts.items():
+                    self._ignored[k] = self._ignored.get(k, 0) + c
+                try:
+                    link.link.close()
+                except Exception:
+                    pass
+            self._links = []
+            self._started = False
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Land or hold every vehicle, close the sockets, the log and an owned simulator."""
+        self._shutdown()
+        if self._log is not None:
+            self._log.close()
+        if self.simulator is not None:
+            self.simulator.close()
+            self.simulator = None
+        super().close(raise_if_closed=raise_if_closed)
+
+    def __enter__(self) -> MAVLinkSwarmEnv:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def status(self) -> dict[str, Any]:
+        """Counters of failsafes and ignored messages, and the measured loop periods."""
+        ignored = dict(self._ignored)
+        for link in self._links:
+            for k, c in link.counts.items():
+                ignored[k] = ignored.get(k, 0) + c
+        return {"failsafes": dict(self.counters), "ignored": ignored, "periods": list(self.periods)}
+
+
+_ENV_KWARGS = {"connections", "base_port", "host", "arena", "config", "log", "logger", "device"}
+
+
+def _plain_value(x: torch.Tensor) -> Any:
+    """A JSON-ready value of a tensor (rounded floats)."""
+    if x.is_floating_point():
+        return [round(v, 4) for v in x.tolist()] if x.ndim else round(float(x), 4)
+    return x.tolist()
+
+
+def _clone(generator: torch.Generator) -> torch.Generator:
+    twin = torch.Generator(device=generator.device)
+    twin.set_state(generator.get_state())
+    return twin
+
+
+def _config_dict(scenario: Scenario) -> dict[str, Any]:
+    config = getattr(scenario, "config", None)
+    try:
+        return asdict(config) if config is not None else {}
+    except TypeError:
+        return {}
