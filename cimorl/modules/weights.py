@@ -9,6 +9,7 @@ re-exported here). Equations, departures from the paper and stability: ``docs/we
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, Literal
 
 import torch
@@ -23,6 +24,7 @@ from cimorl.modules.attention import (
     cosine_attention,
     cosine_gram,
     masked_row_softmax,
+    unit,
 )
 from cimorl.modules.ode_stability import (
     INTEGRATORS,
@@ -70,7 +72,22 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
 
     Each evaluation of the vector field reads only agent ``i``'s own data and that of its
     neighbours ``j`` with ``S[i, j]``: one communication round (``substeps`` rounds per env step
-    with Euler, ``4 * substeps`` with RK4).
+    with Euler, ``4 * substeps`` with RK4), so by default a teammate ``h`` hops away changes
+    agent ``i``'s weights within one env step for every ``h`` up to that number of rounds.
+
+    **Exchanges** (``exchanges=E``, for links that carry fewer messages per env step, e.g. one
+    radio message per control step): the step's ``substeps`` are split into ``E`` equal segments.
+    One exchange is one message per agent, its current ``(Xi_i, x1_i, x2_i)`` (the field reads
+    the neighbours' ``x1`` through ``So_Xi [x1, x2]`` as well as their ``x2``), received by all its
+    neighbours at the start of each segment. Within a segment agent ``i`` integrates with its
+    *own* current (stage) values for its own row and the *held* (last received) values
+    ``x^h_j`` of its neighbours ``j != i``: ``So_Xi [x1, x2]`` becomes
+    ``diag(So_Xi) [x1, x2]_i + offdiag(So_Xi) [x1^h, x2^h]``, ``So_x`` is the attention of
+    ``cos(x2_i, x2^h_j)`` (self-similarity from ``i``'s own current ``x2_i``) and ``So_x x2``
+    likewise diagonal-current plus off-diagonal-held. ``Xi`` is constant over the step, so
+    ``So_Xi`` is unchanged. Influence then travels at most ``E`` hops per env step. With Euler,
+    ``exchanges=substeps`` reproduces ``exchanges=None`` exactly (every evaluation starts a
+    segment); RK4's default (one round per stage) has no ``E`` equivalent.
 
     Recurrent state, the TorchRL way (like :class:`torchrl.modules.LSTMModule`): ``x1``/``x2`` are
     read from the input (zeros when absent), zeroed where ``is_init`` is set, and written under
@@ -94,6 +111,11 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
             :func:`max_stable_dt`.
         substeps: integrator substeps per env step (one env step = ``dt * substeps`` ODE time).
         integrator: ``"rk4"`` (classic Runge–Kutta) or ``"euler"`` (explicit Euler).
+        exchanges: ``None`` (default): neighbours' current values at every vector-field
+            evaluation, as above; an int ``E >= 1`` dividing ``substeps``: ``E`` exchanges per
+            env step, neighbours' values held in between (see "Exchanges" above). Settable after
+            construction (``module.exchanges = 2``); it is no parameter and no buffer, so the
+            ``state_dict`` does not change. Ignored in ``"no_sync"`` mode (no dynamics).
         gain_max: upper bound of the diagonal gains ``W_A``, ``W_B``.
         gain_a: initial ``W_A`` (x2 attention coupling), in ``(0, gain_max)``.
         gain_b: initial ``W_B`` (x1 integrator coupling), in ``(0, gain_max)``.
@@ -122,8 +144,9 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         is_init_key: the episode-start flag written by :class:`torchrl.envs.InitTracker`.
 
     Raises:
-        ValueError: on an unknown mode/integrator, a parameter outside its bounds, or a ``dt`` too
-            large for the gain bounds (the message gives the largest accepted ``dt``).
+        ValueError: on an unknown mode/integrator, a parameter outside its bounds, a ``dt`` too
+            large for the gain bounds (the message gives the largest accepted ``dt``), or
+            ``exchanges`` not ``None`` nor an int ``>= 1`` dividing ``substeps``.
 
     Examples:
         >>> import torch
@@ -150,6 +173,7 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         dt: float = 0.25,
         substeps: int = 4,
         integrator: Integrator = "rk4",
+        exchanges: int | None = None,
         gain_max: float = 4.0,
         gain_a: float = 2.0,
         gain_b: float = 2.0,
@@ -225,6 +249,7 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         self._init_kwargs: dict[str, Any] = {
             name: value for name, value in init_kwargs.items() if name not in ("self", "__class__")
         }
+        self.exchanges = exchanges  # validated (and kept in _init_kwargs) by the setter
 
         self.embedding_key = embedding_key or group_key(group, "embedding")
         self.adjacency_key = adjacency_key or group_key(group, "adjacency")
@@ -240,6 +265,25 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         in_keys += [self.x1_key, self.x2_key, self.is_init_key]
         self.in_keys = in_keys
         self.out_keys = [self.concentration_key, self.next_x1_key, self.next_x2_key]
+
+    @property
+    def exchanges(self) -> int | None:
+        """Exchanges of ``(Xi, x1, x2)`` with the neighbours per env step (``None``: every evaluation)."""
+        return self._exchanges
+
+    @exchanges.setter
+    def exchanges(self, value: int | None) -> None:
+        if value is not None:
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"exchanges must be None or an int >= 1, got {value!r}")
+            value = int(value)
+            if self.substeps % value:
+                raise ValueError(
+                    f"exchanges={value!r} must divide substeps={self.substeps} (each exchange "
+                    "starts an equal segment of substeps)"
+                )
+        self._exchanges = value
+        self._init_kwargs["exchanges"] = value  # rekeyed twins keep it
 
     # ------------------------------------------------------------------ the maths
     def neighbourhood(self, adjacency: torch.Tensor) -> torch.Tensor:
@@ -284,6 +328,41 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         log_mask = additive_mask(mask, x2.dtype) if log_mask is None else log_mask
         return cosine_attention(x2, sharpness, log_mask, self.eps)
 
+    def exchange_state_attention(
+        self,
+        x2: torch.Tensor,
+        held_x2: torch.Tensor,
+        sharpness: torch.Tensor,
+        log_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """``So_x`` between exchanges: row ``i`` from ``cos(x2_i, held_x2_j)``, self from ``x2_i``.
+
+        Equal to :meth:`state_attention` (bit for bit) when ``held_x2 == x2``; in ``"no_clust"``
+        mode, like it, the fixed row-normalised ``S``.
+
+        Args:
+            x2: agents' own current (projected) weight states ``[*B, N, K]``.
+            held_x2: the last received (projected) weight states ``[*B, N, K]``.
+            sharpness: ``W_x``.
+            log_mask: ``additive_mask`` of ``S`` with self-loops.
+        """
+        if self.mode == "no_clust":
+            mask = torch.isfinite(log_mask)
+            return mask.to(x2.dtype) / mask.sum(-1, keepdim=True).to(x2.dtype)
+        if self.center_state:
+            x2 = x2 - x2.mean(-1, keepdim=True)
+            held_x2 = held_x2 - held_x2.mean(-1, keepdim=True)
+        u, v = unit(x2, self.eps), unit(held_x2, self.eps)
+        n, k = u.shape[-2:]
+        scaled = u.reshape(-1, n, k) * sharpness
+        logits = torch.baddbmm(
+            log_mask.reshape(-1, n, n), scaled, v.reshape(-1, n, k).transpose(-1, -2)
+        ).reshape(log_mask.shape)  # (i, j): i's current against j's held, as cosine_attention
+        scaled = scaled.reshape(u.shape)
+        # the diagonal becomes i's current against itself (a zero correction when held == x2)
+        own = (scaled * u).sum(-1) - (scaled * v).sum(-1)  # [*B, N]
+        return (logits + torch.diag_embed(own)).softmax(dim=-1)
+
     def vector_field(
         self,
         x1: torch.Tensor,
@@ -294,10 +373,13 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         coefficients: dict[str, torch.Tensor] | None = None,
         log_mask: torch.Tensor | None = None,
         so_x: torch.Tensor | None = None,
+        held: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-hand side of Eq. (7), evaluated at the projected ``x2``.
 
         Row ``i`` of the result reads only rows ``j`` with ``mask[i, j]``: one communication round.
+        With ``held``, row ``i`` reads its own current ``x1_i``, ``x2_i`` and the neighbours'
+        held ones instead (no communication: the class docstring's "Exchanges").
 
         Args:
             x1: auxiliary state ``[*B, N, K]``.
@@ -308,6 +390,8 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
             coefficients: the constrained parameters (recomputed when omitted).
             log_mask: the additive mask of ``mask`` (recomputed when omitted).
             so_x: a fixed ``So_x`` (``"no_clust"``); computed from ``x2`` when omitted.
+            held: ``(x1, x2)`` ``[*B, N, K]`` last received from the neighbours (``x2`` projected
+                here too); ``None``: the neighbours' current values.
 
         Returns:
             ``(dx1, dx2)``, each ``[*B, N, K]``.
@@ -315,13 +399,24 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         c = self._coefficients() if coefficients is None else coefficients
         bound = c["bound"]  # [K]
         x2 = torch.maximum(torch.minimum(x2, bound), -bound)
-        if so_x is None:
-            so_x = self.state_attention(x2, mask, c["sharpness_x"], log_mask)  # [*B, N, N]
         k = x2.shape[-1]
-        states = torch.cat([x1, x2], dim=-1)  # [*B, N, 2K]: one pass over So_Xi for both
-        lap_xi = states - so_xi @ states  # (I - So_Xi) [x1, x2]
-        lap_xi_x1, lap_xi_x2 = lap_xi[..., :k], lap_xi[..., k:]
-        lap_x_x2 = x2 - so_x @ x2  # (I - So_x) x2
+        if held is None:  # (the order of the operations of Eq. (7) as ever: same gradients)
+            if so_x is None:
+                so_x = self.state_attention(x2, mask, c["sharpness_x"], log_mask)  # [*B, N, N]
+            states = torch.cat([x1, x2], dim=-1)  # [*B, N, 2K]: one pass over So_Xi for both
+            lap_xi = states - so_xi @ states  # (I - So_Xi) [x1, x2]
+            lap_xi_x1, lap_xi_x2 = lap_xi[..., :k], lap_xi[..., k:]
+            lap_x_x2 = x2 - so_x @ x2  # (I - So_x) x2
+        else:
+            held_x1, held_x2 = held
+            held_x2 = torch.maximum(torch.minimum(held_x2, bound), -bound)
+            if so_x is None:
+                log_mask = additive_mask(mask, x2.dtype) if log_mask is None else log_mask
+                so_x = self.exchange_state_attention(x2, held_x2, c["sharpness_x"], log_mask)
+            states = torch.cat([x1, x2], dim=-1)
+            lap_xi = _held_laplacian(so_xi, states, torch.cat([held_x1, held_x2], dim=-1))
+            lap_xi_x1, lap_xi_x2 = lap_xi[..., :k], lap_xi[..., k:]
+            lap_x_x2 = _held_laplacian(so_x, x2, held_x2)
         dx1 = -lap_xi_x2 * c["gain_b"]
         dx2 = -(c["tau"] + xi) * x2 - lap_x_x2 * c["gain_a"] + lap_xi_x1 * c["gain_b"] + xi * bound
         return dx1, dx2
@@ -332,7 +427,9 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         """Advance ``(x1, x2)`` by one env step (``substeps`` steps of size ``dt``).
 
         ``x2`` is projected onto ``[-B, B]`` after every substep (and the vector field is
-        evaluated at the projected ``x2``, so the RK4 stages stay in the box too).
+        evaluated at the projected ``x2``, so the RK4 stages stay in the box too). With
+        :attr:`exchanges` ``E``, the substeps run in ``E`` segments of ``substeps // E``; each
+        begins with one exchange (the states at its start become the held values).
 
         Args:
             x1: ``[*B, N, K]``.
@@ -349,18 +446,44 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         log_mask = None if self.mode == "no_clust" else additive_mask(mask, x2.dtype)
         so_x = so_xi if self.mode == "no_clust" else None  # both row-normalised S
 
-        def f(y1: torch.Tensor, y2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            return self.vector_field(y1, y2, xi, so_xi, mask, c, log_mask, so_x)
+        exchanges = self.exchanges
+        if exchanges is None:
 
-        return integrate_fixed_step(
-            f,
-            x1,
-            x2,
-            dt=self.dt,
-            substeps=self.substeps,
-            integrator=self.integrator,
-            bound=c["bound"],
-        )
+            def f(y1: torch.Tensor, y2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                return self.vector_field(y1, y2, xi, so_xi, mask, c, log_mask, so_x)
+
+            return integrate_fixed_step(
+                f,
+                x1,
+                x2,
+                dt=self.dt,
+                substeps=self.substeps,
+                integrator=self.integrator,
+                bound=c["bound"],
+            )
+        if self.substeps % exchanges:  # substeps changed after exchanges was set
+            raise ValueError(
+                f"exchanges={exchanges!r} must divide substeps={self.substeps} (each exchange "
+                "starts an equal segment of substeps)"
+            )
+        for _ in range(exchanges):
+            held = (x1, x2)  # one exchange: every agent hears its neighbours' current values
+
+            def f_held(
+                y1: torch.Tensor, y2: torch.Tensor, held: tuple = held
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+                return self.vector_field(y1, y2, xi, so_xi, mask, c, log_mask, so_x, held=held)
+
+            x1, x2 = integrate_fixed_step(
+                f_held,
+                x1,
+                x2,
+                dt=self.dt,
+                substeps=self.substeps // exchanges,
+                integrator=self.integrator,
+                bound=c["bound"],
+            )
+        return x1, x2
 
     def concentration(self, logits: torch.Tensor) -> torch.Tensor:
         """``concentration_min + scale * softmax(logits / temperature)`` over the objectives."""
@@ -501,3 +624,13 @@ class OpinionDynamicsWeights(TensorDictModuleBase, BoundedDynamicsParameters):
         for name, buffer in self.named_buffers(recurse=False):
             setattr(twin, name, buffer)
         return twin
+
+
+def _held_laplacian(so: torch.Tensor, own: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
+    """``own - (diag(so) own + offdiag(so) held)``: ``(I - So)`` with the neighbours' held rows.
+
+    Written as ``(held - so @ held) + (1 - diag(so)) (own - held)``: bit for bit
+    ``own - so @ own`` when ``own == held``, and exactly 0 on an agent without neighbours.
+    """
+    keep = 1 - so.diagonal(dim1=-2, dim2=-1).unsqueeze(-1)  # [*B, N, 1]
+    return (held - so @ held) + keep * (own - held)

@@ -58,6 +58,8 @@ SMOKE = {
         "algo.expert.horizon=1",
     ],
     "train_throughput": ["--preset", "smoke", "--iterations", "1", "--profile"],
+    # no --checkpoint: it trains TINY into {tmp}/run first; rows for 1 and 2 substeps
+    "weight_exchange": ["--substeps", "2", "--quick", "--out", "{tmp}/run", *TINY],
     # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
     "quality_run": [
         "--frames",

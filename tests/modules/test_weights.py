@@ -22,6 +22,7 @@ from torchrl.envs.utils import step_mdp
 
 from cimorl.envs import ResourceAssignmentEnv
 from cimorl.modules import OpinionDynamicsWeights, make_weight_sampler
+from cimorl.modules.ode_stability import integrate_fixed_step
 from cimorl.modules.weights import max_stable_dt
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -425,6 +426,180 @@ def test_disconnected_components_evolve_independently():
         torch.testing.assert_close(
             joint[state], torch.cat([a[state] for a in alone]), atol=1e-6, rtol=0
         )
+
+
+# ---------------------------------------------------------------------------- exchanges
+def _exchange_inputs(gen, n, k, batch=()):
+    xi = torch.rand(*batch, n, k, generator=gen)
+    x1 = torch.randn(*batch, n, k, generator=gen)
+    x2 = torch.rand(*batch, n, k, generator=gen) * 2 - 1
+    return xi, x1, x2
+
+
+def _next_states(module, xi, adjacency, x1, x2):
+    out = module(_td(xi, adjacency, x1, x2))
+    return out["next", "agents", "x1"], out["next", "agents", "x2"]
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_exchanges_none_is_eq7_reading_current_neighbours_at_every_evaluation(integrator):
+    """The default: Eq. (7) with the neighbours' current values in every evaluation, bit for bit
+    (the reference below is the step as it was before ``exchanges`` existed)."""
+    gen = torch.Generator().manual_seed(30)
+    n, k = 6, 3
+    dt = EULER_DT if integrator == "euler" else 0.25
+    module = OpinionDynamicsWeights(k, integrator=integrator, dt=dt, substeps=3)
+    assert module.exchanges is None
+    _randomise_parameters(module, gen, scale=1.0)
+    adjacency = torch.rand(2, n, n, generator=gen) < 0.5
+    xi, x1, x2 = _exchange_inputs(gen, n, k, (2,))
+    with torch.no_grad():
+        mask = module.neighbourhood(adjacency)
+        so_xi = module.embedding_attention(xi, mask)
+        bound, gain_a, gain_b, tau = (
+            module.input_gain,
+            module.gain_a,
+            module.gain_b,
+            module.tau,
+        )
+
+        def field(y1, y2):
+            y2 = torch.maximum(torch.minimum(y2, bound), -bound)
+            so_x = module.state_attention(y2, mask)
+            states = torch.cat([y1, y2], dim=-1)
+            lap_xi = states - so_xi @ states
+            lap_x = y2 - so_x @ y2
+            dy1 = -lap_xi[..., k:] * gain_b
+            dy2 = -(tau + xi) * y2 - lap_x * gain_a + lap_xi[..., :k] * gain_b + xi * bound
+            return dy1, dy2
+
+        expected = integrate_fixed_step(
+            field, x1, x2, dt=dt, substeps=3, integrator=integrator, bound=bound
+        )
+        got = _next_states(module, xi, adjacency, x1, x2)
+        module.exchanges = 1  # set and unset after construction: back to the default exactly
+        assert not torch.equal(_next_states(module, xi, adjacency, x1, x2)[1], got[1])
+        module.exchanges = None
+        again = _next_states(module, xi, adjacency, x1, x2)
+    for a, b, c in zip(expected, got, again, strict=True):
+        assert torch.equal(a, b) and torch.equal(b, c)
+    assert set(module.state_dict()) == set(OpinionDynamicsWeights(k).state_dict())
+
+
+@pytest.mark.parametrize("exchanges", [1, 2])
+def test_influence_travels_as_many_hops_per_step_as_there_are_exchanges(exchanges):
+    """Path graph 0-1-2-...: with E exchanges an agent more than E hops from agent 0 cannot change
+    agent 0's step (bit for bit), whether its Xi, x1 or x2 changes; one E hops away does. Without
+    the option (16 rounds with RK4) the agent E + 1 hops away is heard within the same step."""
+    gen = torch.Generator().manual_seed(31)
+    n, k = 6, 3
+    module = OpinionDynamicsWeights(k, substeps=4, exchanges=exchanges)
+    default = OpinionDynamicsWeights(k, substeps=4)
+    adjacency = _path_graph(n)
+    xi, x1, x2 = _exchange_inputs(gen, n, k)
+
+    def agent0(mod, j=None, name=None):
+        inputs = {"xi": xi.clone(), "x1": x1.clone(), "x2": x2.clone()}
+        if j is not None:
+            inputs[name][j] = (inputs[name][j] + 0.3).clamp(max=1.0) if name == "xi" else -1.5
+        with torch.no_grad():
+            s1, s2 = _next_states(mod, inputs["xi"], adjacency, inputs["x1"], inputs["x2"])
+        return torch.cat([s1[0], s2[0]])
+
+    ref, ref_default = agent0(module), agent0(default)
+    for name in ("xi", "x1", "x2"):
+        for j in range(exchanges + 1, n):
+            assert torch.equal(agent0(module, j, name), ref), (j, name)
+        assert not torch.equal(agent0(module, exchanges, name), ref), name
+        assert not torch.equal(agent0(default, exchanges + 1, name), ref_default), name
+
+
+@pytest.mark.parametrize("mode", ["full", "no_clust"])
+def test_euler_with_one_exchange_per_evaluation_equals_the_default_exactly(mode):
+    gen = torch.Generator().manual_seed(32)
+    n, k, substeps = 7, 4, 6
+    kwargs = dict(integrator="euler", dt=EULER_DT, substeps=substeps, mode=mode)
+    module = OpinionDynamicsWeights(k, **kwargs)
+    _randomise_parameters(module, gen, scale=1.0)
+    adjacency = torch.rand(3, n, n, generator=gen) < 0.5
+    xi, x1, x2 = _exchange_inputs(gen, n, k, (3,))
+    x2 = x2 * 3  # partly outside the box: the held x2 is projected like the own one
+    with torch.no_grad():
+        ref = _rollout(module, xi, adjacency, x1, x2, 3)
+        module.exchanges = substeps  # every Euler evaluation starts with a fresh exchange
+        same = _rollout(module, xi, adjacency, x1, x2, 3)
+        module.exchanges = substeps // 2  # two evaluations per exchange: no longer the same
+        fewer = _rollout(module, xi, adjacency, x1, x2, 3)
+    assert all(torch.equal(a, b) for a, b in zip(ref, same, strict=True))
+    assert not torch.equal(ref[1], fewer[1])
+
+
+@pytest.mark.parametrize("mode", ["full", "no_clust"])
+def test_between_exchanges_agent_i_sees_its_own_current_row_and_its_neighbours_held_rows(mode):
+    """Row i of the field with held values is the default field evaluated on the world as i sees
+    it: its own current (x1, x2) and everyone else's held ones (So_x's self-similarity included)."""
+    gen = torch.Generator().manual_seed(34)
+    n, k = 6, 3
+    module = OpinionDynamicsWeights(k, mode=mode)
+    _randomise_parameters(module, gen, scale=1.0)
+    adjacency = torch.rand(2, n, n, generator=gen) < 0.6
+    xi, x1, x2 = _exchange_inputs(gen, n, k, (2,))
+    _, held1, held2 = _exchange_inputs(gen, n, k, (2,))
+    with torch.no_grad():
+        mask = module.neighbourhood(adjacency)
+        so_xi = module.embedding_attention(xi, mask)
+        dx1, dx2 = module.vector_field(x1, x2, xi, so_xi, mask, held=(held1, held2))
+        for i in range(n):
+            view1, view2 = held1.clone(), held2.clone()
+            view1[:, i], view2[:, i] = x1[:, i], x2[:, i]
+            e1, e2 = module.vector_field(view1, view2, xi, so_xi, mask)
+            torch.testing.assert_close(dx1[:, i], e1[:, i], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(dx2[:, i], e2[:, i], rtol=1e-5, atol=1e-6)
+        # and it differs from reading the neighbours' current values
+        assert not torch.allclose(dx2, module.vector_field(x1, x2, xi, so_xi, mask)[1])
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_an_isolated_agent_is_unaffected_by_exchanges(integrator):
+    gen = torch.Generator().manual_seed(33)
+    n, k = 6, 3
+    dt = EULER_DT if integrator == "euler" else 0.25
+    module = OpinionDynamicsWeights(k, integrator=integrator, dt=dt, substeps=4)
+    _randomise_parameters(module, gen, scale=1.0)
+    adjacency = _random_connected(1, n, 0.6, gen)[0]
+    adjacency[3, :] = False  # agent 3 hears nobody and nobody hears it
+    adjacency[:, 3] = False
+    xi, x1, x2 = _exchange_inputs(gen, n, k)
+    with torch.no_grad():
+        ref = _next_states(module, xi, adjacency, x1, x2)
+        for exchanges in (1, 2, 4):
+            module.exchanges = exchanges
+            out = _next_states(module, xi, adjacency, x1, x2)
+            for a, b in zip(ref, out, strict=True):
+                assert torch.equal(a[3], b[3]), exchanges
+            if integrator == "rk4" or exchanges < 4:  # (Euler with 4 is the default exactly)
+                assert not torch.equal(ref[1], out[1])  # the connected agents are affected
+
+
+def test_bad_exchanges_raise_naming_the_value_and_rekeyed_keeps_it():
+    for value in (0, -2, 1.5, "2", True):
+        with pytest.raises(
+            ValueError, match=rf"exchanges must be None or an int >= 1, got {value!r}"
+        ):
+            OpinionDynamicsWeights(3, exchanges=value)
+    with pytest.raises(ValueError, match=r"exchanges=3 must divide substeps=4"):
+        OpinionDynamicsWeights(3, exchanges=3)
+    with pytest.raises(ValueError, match=r"exchanges=8 must divide substeps=4"):
+        OpinionDynamicsWeights(3, exchanges=8)
+    module = OpinionDynamicsWeights(3, substeps=6, exchanges=3)
+    with pytest.raises(ValueError, match=r"exchanges=4 must divide substeps=6"):
+        module.exchanges = 4
+    assert module.exchanges == 3  # a refused value leaves the old one
+    module.exchanges = 2
+    assert module.rekeyed("team_1").exchanges == 2
+    module.substeps = 5  # changed behind its back: the step refuses instead of guessing
+    with pytest.raises(ValueError, match=r"exchanges=2 must divide substeps=5"):
+        module(_td(torch.rand(4, 3), torch.ones(4, 4, dtype=torch.bool)))
 
 
 # ---------------------------------------------------------------------------- equivariance
