@@ -9,6 +9,7 @@ from omegaconf import OmegaConf
 
 from cimorl.algorithms import registered
 from cimorl.training.config import (
+    DeployConfig,
     EnvConfig,
     EvalConfig,
     ExperimentConfig,
@@ -36,6 +37,7 @@ def register_configs() -> None:
     cs.store(group=SCHEMA_GROUP, name="train", node=TrainConfig)
     cs.store(group=SCHEMA_GROUP, name="eval", node=EvalConfig)
     cs.store(group=SCHEMA_GROUP, name="match", node=MatchConfig)
+    cs.store(group=SCHEMA_GROUP, name="deploy", node=DeployConfig)
     for group, node in (
         ("env", EnvConfig),
         ("model", ModelConfig),

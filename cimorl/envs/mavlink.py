@@ -368,7 +368,7 @@ class MAVLinkSwarmEnv(EnvBase):
             self.num_vehicles, dtype=torch.bool
         )  # landed / landing: no setpoints
         self._landing_acked = [False] * self.num_vehicles
-        self._next_tick = 0.0
+        self._next_tick: float | None = None
         self._last_tick: float | None = None
         self._boot = time.monotonic()
         self.counters: dict[str, int] = {
@@ -590,7 +590,7 @@ class MAVLinkSwarmEnv(EnvBase):
             state = sc.reset((), self._generator)
         state = self._fly_to(state)
         self._state = state
-        self._next_tick = time.monotonic() + self.period
+        self._next_tick = None  # the 20 Hz grid starts at the episode's first step
         self._last_tick = None
         if self._log is not None:
             self._log.write("reset", state=state)
@@ -792,6 +792,8 @@ class MAVLinkSwarmEnv(EnvBase):
     def _wait_for_tick(self) -> bool:
         """Sleep until the next tick of the ``rate_hz`` grid; ``True`` if it was already missed."""
         now = time.monotonic()
+        if self._next_tick is None:
+            self._next_tick = now + self.period
         overrun = now > self._next_tick
         if overrun:
             missed = math.floor((now - self._next_tick) / self.period) + 1

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import select
 import signal
 import socket
 import threading
@@ -218,7 +219,14 @@ class SimulatedSwarm:
                 self._heartbeat(now)
                 next_heartbeat += 1.0
             wake = min(next_physics, next_telemetry, next_heartbeat)
-            self._stop.wait(max(0.0, min(wake - time.monotonic(), 0.002)))
+            # sleep in select() until a datagram or the next event: few wake-ups, so the thread
+            # leaves the GIL to the process it lives in (a deploy dry run, the tests)
+            timeout = max(0.0, min(wake - time.monotonic(), 0.01))
+            sockets = [link.port for link in self._links]
+            try:
+                select.select(sockets, [], [], timeout)
+            except (OSError, ValueError):  # a socket closed under us: close() is under way
+                self._stop.wait(timeout)
 
     def _ms(self, now: float) -> int:
         return int((now - self._boot) * 1000)

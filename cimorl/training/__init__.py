@@ -17,6 +17,7 @@ from cimorl.training.checkpoint import load_checkpoint, load_policy, save_checkp
 from cimorl.training.checkpoint_eval import FILES, evaluate_checkpoint
 from cimorl.training.collectors import EnvMaker, make_collector
 from cimorl.training.config import (
+    DeployConfig,
     EnvConfig,
     EvalConfig,
     ExperimentConfig,
@@ -45,6 +46,7 @@ __all__ = [
     "FILES",
     "STOP",
     "ConfigError",
+    "DeployConfig",
     "EnvConfig",
     "EnvMaker",
     "EvalConfig",

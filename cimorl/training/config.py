@@ -15,6 +15,7 @@ from omegaconf import MISSING
 from cimorl.algorithms.config import ModelConfig
 
 __all__ = [
+    "DeployConfig",
     "EnvConfig",
     "EvalConfig",
     "ExperimentConfig",
@@ -112,3 +113,21 @@ class MatchConfig:
     team_size: int | None = MISSING  # agents per team; null: the first checkpoint's
     weights: list[float] | None = MISSING  # [K] for policies that act from given weights
     actions: str = MISSING  # mean | sample
+
+
+@dataclass
+class DeployConfig:
+    """Options of ``cimorl-deploy``; their defaults live in ``cimorl/conf/deploy.yaml``."""
+
+    checkpoint: str = MISSING  # a checkpoint.pt written by cimorl-train
+    out: str = MISSING  # output dir (also Hydra's run dir)
+    dry_run: bool = MISSING  # fly the shipped vehicle simulator on free loopback ports
+    connections: list[str] | None = MISSING  # one pymavlink connection string per vehicle
+    host: str = MISSING  # default connections: udpin:<host>:<base_port + v>
+    base_port: int = MISSING
+    steps: int | None = MISSING  # control steps; null: the checkpoint's env.max_steps
+    seed: int = MISSING  # the mission's start (sampled by the scenario)
+    weights: list[float] | None = MISSING  # [K] for policies that act from given weights
+    exchanges: int | None = MISSING  # weight-ODE neighbour exchanges per step; null: training's
+    arena: dict[str, Any] = field(default_factory=dict)  # ArenaBox: center (NED m), scale (m)
+    mavlink: dict[str, Any] = field(default_factory=dict)  # MAVLinkConfig fields

@@ -1,0 +1,71 @@
+"""``cimorl-deploy``: a trained policy flies MAVLink vehicles; flight log, score and plot in ``out``.
+
+Run ``cimorl-deploy checkpoint=run/checkpoint.pt --dry-run`` to fly the shipped vehicle
+simulator (no vehicles needed), or give ``connections=[...]`` / ``base_port=`` for real ones
+(``docs/mavlink.md``). Ctrl-C lands every vehicle before exiting.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from cimorl.apps._errors import EXIT_CONFIG, creatable_run_dir, one_paragraph_errors
+from cimorl.apps.config import register_configs
+from cimorl.training.deployment import deploy
+
+__all__ = ["main"]
+
+log = logging.getLogger(__name__)
+
+
+@hydra.main(version_base="1.3", config_path="pkg://cimorl.conf", config_name="deploy")
+def _app(cfg: DictConfig) -> None:
+    out = Path(HydraConfig.get().runtime.output_dir)
+    with one_paragraph_errors(log, "cimorl-deploy"):
+        plain = OmegaConf.to_container(cfg, resolve=True)
+        score = deploy(
+            cfg.checkpoint,
+            out,
+            dry_run=cfg.dry_run,
+            connections=plain["connections"],
+            host=cfg.host,
+            base_port=cfg.base_port,
+            steps=cfg.steps,
+            seed=cfg.seed,
+            weights=plain["weights"],
+            exchanges=cfg.exchanges,
+            arena=plain["arena"],
+            mavlink=plain["mavlink"],
+        )
+    names = score["objectives"]
+    lines = [f"{'objective':<14} {'flight':>10} {'simulated':>10}"]
+    for name, a, b in zip(names, score["flight_return"], score["simulated_return"], strict=True):
+        lines.append(f"{name:<14} {a:>10.4g} {b:>10.4g}")
+    fails = {k: v for k, v in score["failsafes"].items() if v}
+    print(
+        "\n".join(lines)
+        + f"\n{score['steps']} steps, period p50 {score['period_s']['p50'] * 1e3:.1f} ms"
+        + f" p99 {score['period_s']['p99'] * 1e3:.1f} ms, failsafes {fails or 'none'}"
+        + f"\noutputs in {out}"
+    )
+
+
+def main() -> None:
+    """Console entry: ``cimorl-deploy checkpoint=PATH [--dry-run] [steps=N] [out=DIR] ...``."""
+    register_configs()
+    sys.argv = [("dry_run=true" if a == "--dry-run" else a) for a in sys.argv]
+    problem = creatable_run_dir("deploy", sys.argv[1:])
+    if problem is not None:
+        log.error("cimorl-deploy: %s: choose another out=", problem)
+        raise SystemExit(EXIT_CONFIG)
+    _app()
+
+
+if __name__ == "__main__":
+    main()

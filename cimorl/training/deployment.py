@@ -1,0 +1,187 @@
+"""What ``cimorl-deploy`` runs: a trained policy flies a MAVLink swarm; log, score and plot.
+
+:func:`deploy` loads a ``cimorl-train`` checkpoint onto a
+:class:`~cimorl.envs.mavlink.MAVLinkSwarmEnv` (the checkpoint's scenario), flies one mission with
+the decentralised policy (weight predictors with their own weights, the weight ODE limited to
+``exchanges`` neighbour exchanges per control step; other algorithms from given ``weights``),
+and writes to ``out``: ``flight.jsonl`` (the flight log), ``score.json`` (per-objective team
+returns of the flight, next to the same policy from the same measured start in the simulated
+scenario, failsafe counts and loop timing) and ``trajectories.png``. ``dry_run`` flies the
+shipped vehicle simulator on free loopback ports instead of real vehicles.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from cimorl._utils import scenario_of
+from cimorl.envs import FixedWeights
+from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkSwarmEnv
+from cimorl.errors import ConfigError
+from cimorl.training.checkpoint import load_checkpoint
+from cimorl.training.envs import make_env_factory
+from cimorl.training.matches import policy_from_checkpoint
+from cimorl.training.report import to_jsonable
+
+__all__ = ["DEPLOY_FILES", "deploy", "set_exchanges"]
+
+#: what :func:`deploy` writes into ``out``
+DEPLOY_FILES = {
+    "flight_log": "flight.jsonl",
+    "score": "score.json",
+    "trajectories": "trajectories.png",
+}
+
+
+def set_exchanges(policy: torch.nn.Module, exchanges: int | None) -> int:
+    """Set ``exchanges`` on every weight ODE in ``policy``; returns how many were set."""
+    from cimorl.modules.weights import OpinionDynamicsWeights
+
+    found = 0
+    for module in policy.modules():
+        if isinstance(module, OpinionDynamicsWeights):
+            if not hasattr(module, "exchanges"):
+                raise ConfigError("this OpinionDynamicsWeights has no 'exchanges' option")
+            module.exchanges = exchanges
+            found += 1
+    return found
+
+
+def _acting(
+    path: Path, env: Any, weights: Sequence[float] | None, exchanges: int | None
+) -> tuple[Any, TransformedEnv, bool, int]:
+    """``(module, env with its primers or fixed weights, predicts weights, ODEs limited)``."""
+    policy = policy_from_checkpoint(path, env, weights=weights)
+    if policy.primers is None:
+        return policy.module, TransformedEnv(env, FixedWeights(policy.weights[None])), False, 0
+    groups = scenario_of(env).group_names
+    primers = Compose(*[t for g in groups for t in policy.primers(g)])
+    limited = set_exchanges(policy.module, exchanges)
+    return policy.module, TransformedEnv(env, primers), True, limited
+
+
+def _rollout(module: Any, env: TransformedEnv, steps: int, start: TensorDict | None = None):
+    """One deterministic episode (from ``start``, a ``"state"`` of the env's batch, if given)."""
+    given = None if start is None else TensorDict({"state": start}, env.batch_size)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset(given)
+        module(td.clone())  # warm-up: the first call's one-time costs fall before the clock starts
+        return env.rollout(steps, module, tensordict=td, auto_reset=False, break_when_any_done=True)
+
+
+def _team_return(td: TensorDict, groups: Sequence[str]) -> torch.Tensor:
+    """``[K]`` team-mean return of a rollout ``[..., T]``."""
+    rewards = torch.cat([td["next", g, "reward"] for g in groups], -2)  # [..., T, N, K]
+    return rewards.sum(-3).mean(-2).reshape(-1, rewards.shape[-1])[0]
+
+
+def deploy(
+    checkpoint: Path | str,
+    out: Path | str,
+    *,
+    dry_run: bool = False,
+    connections: Sequence[str] | None = None,
+    host: str = "127.0.0.1",
+    base_port: int = 14550,
+    steps: int | None = None,
+    seed: int = 0,
+    weights: Sequence[float] | None = None,
+    exchanges: int | None = 1,
+    arena: Mapping[str, Any] | None = None,
+    mavlink: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Fly one mission of ``steps`` control steps with the checkpoint's policy; see the module.
+
+    Raises:
+        ConfigError: not a checkpoint, a scenario without a MAVLink face, bad options.
+        MAVLinkStartupError: a vehicle was not ready (nothing is left flying).
+    """
+    path, out = Path(checkpoint), Path(out)
+    state = load_checkpoint(path)
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.create(state["config"])
+    scenario = scenario_of(make_env_factory(config.env)(1, 0))
+    if scenario is None:
+        raise ConfigError(
+            f"{path}: env {config.env.get('name')!r} is not a cimorl scenario; only scenarios "
+            "(resource, attack_defend) can be flown over MAVLink"
+        )
+    steps = int(config.env.max_steps) if steps is None else int(steps)
+    if steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {steps}")
+    try:
+        box = ArenaBox(**{k: tuple(v) if k == "center" else v for k, v in (arena or {}).items()})
+        options = dict(mavlink or {})
+        if options.get("geofence") is not None:
+            options["geofence"] = tuple(tuple(float(x) for x in b) for b in options["geofence"])
+        link_config = MAVLinkConfig(**options)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"cimorl-deploy: {err}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / DEPLOY_FILES["flight_log"]
+    kwargs = dict(arena=box, config=link_config, log=log)
+    if dry_run:
+        env = MAVLinkSwarmEnv.with_simulator(scenario, seed=seed, **kwargs)
+    else:
+        env = MAVLinkSwarmEnv(
+            scenario, connections, base_port=base_port, host=host, seed=seed, **kwargs
+        )
+    with env:
+        module, acting, predicts, limited = _acting(path, env, weights, exchanges)
+        td = _rollout(module, acting, steps)
+    groups = scenario.group_names
+    sim = make_env_factory(config.env)(1, 0)
+    twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
+    twin = _rollout(twin_module, twin_env, td.shape[0], td[0]["state"].unsqueeze(0))
+    twin_env.close()
+    periods = torch.tensor(env.periods) if env.periods else torch.zeros(1)
+    status = env.status()
+    score = {
+        "checkpoint": str(path),
+        "algorithm": config.algo.name,
+        "dry_run": dry_run,
+        "steps": td.shape[0],
+        "objectives": list(scenario.objective_names),
+        "flight_return": _team_return(td, groups),
+        "simulated_return": _team_return(twin, groups),
+        "exchanges_per_step": exchanges if predicts else None,
+        "weight_odes_limited": limited,
+        "failsafes": status["failsafes"],
+        "ignored_messages": status["ignored"],
+        "period_s": {
+            "target": env.period,
+            "p50": float(periods.median()),
+            "p99": float(periods.quantile(0.99)),
+        },
+        "files": {k: str(out / v) for k, v in DEPLOY_FILES.items()},
+    }
+    score = to_jsonable(score)
+    (out / DEPLOY_FILES["score"]).write_text(json.dumps(score, indent=2))
+    _plot(td, scenario, out / DEPLOY_FILES["trajectories"], config.algo.name, dry_run)
+    return score
+
+
+def _plot(td, scenario, path: Path, algo: str, dry_run: bool) -> None:
+    from cimorl.plots import plot_trajectories
+
+    pos = torch.cat([td["state", "pos"], td["next", "state", "pos"][-1:]])  # [T + 1, (T,) n, d]
+    teams = None
+    if pos.ndim == 4:
+        teams = torch.arange(pos.shape[1]).repeat_interleave(pos.shape[2])
+    where = "simulated vehicles (dry run)" if dry_run else "MAVLink vehicles"
+    plot_trajectories(
+        pos.reshape(pos.shape[0], -1, pos.shape[-1]),
+        path,
+        scenario.regions(td[0]["state"]),
+        groups=teams,
+        title=f"{algo} flying {where}: {td.shape[0]} steps",
+    )
