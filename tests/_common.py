@@ -43,3 +43,17 @@ def make_cfg(*overrides: str, config_name: str = "config"):
             if not o.startswith("algo.") or o.split("=")[0].removeprefix("algo.") in algo
         ]
         return compose(config_name, overrides=[*tiny, *overrides])
+
+
+#: tiny cimorl-train runs shared by the test modules that need a trained checkpoint
+TINY_RUNS = {
+    "cimorl": ["algo=cimorl", "env.options.n_agents=3", "env.options.n_consumers=2"],
+    "momappo": [
+        "algo=momappo",
+        "env=attack_defend",
+        "env.options.n_teams=2",
+        "env.options.n_agents=2",
+    ],
+    # off-policy, discrete moves, one mixer per team
+    "momix": ["algo=momix", "env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"],
+}

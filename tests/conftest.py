@@ -23,3 +23,27 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+class _LazyRuns(dict):
+    """``runs[name]``: the checkpoint of TINY_RUNS[name], trained (one iteration) on first use."""
+
+    def __init__(self, root) -> None:
+        super().__init__()
+        self.root = root
+
+    def __missing__(self, name: str):
+        from _common import TINY_RUNS, make_cfg
+
+        from cimorl.training import train
+
+        run = self.root / name
+        train(make_cfg("experiment.total_frames=20", *TINY_RUNS[name]), run)
+        self[name] = run / "checkpoint.pt"
+        return self[name]
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoints(tmp_path_factory) -> dict:
+    """Checkpoints of one-iteration TINY runs (``TINY_RUNS``), each trained once per session."""
+    return _LazyRuns(tmp_path_factory.mktemp("tiny_runs"))

@@ -12,37 +12,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _common import make_cfg
+from _common import TINY_RUNS
 
 from cimorl.apps.evaluate import main
 from cimorl.errors import ConfigError
-from cimorl.training import FILES, evaluate_checkpoint, train
+from cimorl.training import FILES, evaluate_checkpoint
 
-ONE_ITERATION = ["experiment.total_frames=20"]
-RUNS = {  # both algorithms, and both scenarios' regions in the trajectory plot; K = 4 and 2
-    "cimorl": ["algo=cimorl", "env.options.n_agents=3", "env.options.n_consumers=2"],
-    "momappo": [
-        "algo=momappo",
-        "env=attack_defend",
-        "env.options.n_teams=2",
-        "env.options.n_agents=2",
-    ],
-    # off-policy, discrete moves, one mixer per team
-    "momix": ["algo=momix", "env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"],
-}
+RUNS = TINY_RUNS  # both scenarios' regions in the trajectory plot; K = 4 and 2
 EVAL = {"cimorl": {}, "momappo": {"eval_weights": 3, "eval_seed": 7}, "momix": {}}
 METRICS = ("hypervolume", "expected_utility", "sparsity", "spacing", "diversity")
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory) -> dict[str, Path]:
-    out = {}
-    for name, overrides in RUNS.items():
-        cfg = make_cfg(*ONE_ITERATION, *overrides)
-        run = tmp_path_factory.mktemp(name)
-        train(cfg, run)
-        out[name] = run / "checkpoint.pt"
-    return out
+def checkpoints(tiny_checkpoints) -> dict[str, Path]:
+    """cimorl (resource), momappo and momix (attack-defend, 2 x 2): conftest's shared runs."""
+    return tiny_checkpoints
 
 
 def finite(values) -> bool:

@@ -1,0 +1,78 @@
+"""``cimorl-deploy`` (``deploy``): a tiny trained policy flies the shipped simulator."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+import torch
+
+pytest.importorskip("pymavlink")
+
+from cimorl.apps.deploy import main
+from cimorl.envs.flight_log import read_flight_log
+from cimorl.errors import ConfigError
+from cimorl.modules.weights import OpinionDynamicsWeights
+from cimorl.training.deployment import DEPLOY_FILES, deploy, set_exchanges
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tiny_checkpoints):
+    """cimorl on 3 agents; momappo on two teams of two (four vehicles, given weights)."""
+    return tiny_checkpoints
+
+
+def test_a_dry_run_flies_the_policy_and_writes_log_score_and_plot(checkpoints, tmp_path):
+    score = deploy(checkpoints["cimorl"], tmp_path, dry_run=True, exchanges=1)
+    for name in DEPLOY_FILES.values():
+        assert (tmp_path / name).is_file(), name
+    assert score["steps"] == 10  # the checkpoint's env.max_steps (TINY)
+    assert score["weight_odes_limited"] == 1 and score["exchanges_per_step"] == 1
+    assert len(score["flight_return"]) == len(score["objectives"]) == 4
+    assert json.loads((tmp_path / "score.json").read_text())["steps"] == 10
+    log = read_flight_log(tmp_path / "flight.jsonl")
+    steps = log["episodes"][0]["steps"]
+    assert len(steps) == 10
+    # the score is the flight's own rewards: team mean of the logged rewards, summed over steps
+    logged = torch.tensor([s["reward"]["agents"] for s in steps]).sum(0).mean(0)
+    assert torch.allclose(logged, torch.tensor(score["flight_return"]), atol=1e-5)
+    # the simulated twin from the same start stays close on a 10-step mission
+    assert torch.allclose(
+        torch.tensor(score["flight_return"]),
+        torch.tensor(score["simulated_return"]),
+        rtol=0.5,
+        atol=0.1,
+    )
+
+
+def test_several_teams_fly_with_given_weights(checkpoints, tmp_path):
+    score = deploy(checkpoints["momappo"], tmp_path, dry_run=True, steps=5, weights=[0.5, 0.5])
+    assert score["steps"] == 5 and score["exchanges_per_step"] is None
+    assert len(score["flight_return"]) == 2
+
+
+def test_exchanges_reach_every_weight_ode():
+    module = OpinionDynamicsWeights(num_objectives=3, substeps=2)
+    container = torch.nn.Sequential(torch.nn.Identity(), module)
+    assert set_exchanges(container, 2) == 1 and module.exchanges == 2
+    assert set_exchanges(torch.nn.Linear(2, 2), 1) == 0
+
+
+def test_bad_options_are_named(checkpoints, tmp_path):
+    with pytest.raises(ConfigError, match="steps must be >= 1"):
+        deploy(checkpoints["cimorl"], tmp_path, dry_run=True, steps=0)
+    with pytest.raises(ConfigError, match="stale_after"):
+        deploy(checkpoints["cimorl"], tmp_path, dry_run=True, mavlink={"stale_after": -1})
+    with pytest.raises(ConfigError, match="scale"):
+        deploy(checkpoints["cimorl"], tmp_path, dry_run=True, arena={"scale": 0})
+
+
+def test_the_console_form_takes_dry_run_as_a_flag(checkpoints, tmp_path, monkeypatch, capsys):
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    argv = [f"checkpoint={checkpoints['cimorl']}", f"out={tmp_path}", "steps=4", "--dry-run"]
+    monkeypatch.setattr(sys, "argv", ["cimorl-deploy", *argv, *quiet])
+    main()
+    printed = capsys.readouterr().out
+    assert "consumer 1" in printed and "4 steps" in printed and str(tmp_path) in printed
+    assert json.loads((tmp_path / "score.json").read_text())["dry_run"] is True
