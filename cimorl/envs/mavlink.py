@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -379,6 +380,8 @@ class MAVLinkSwarmEnv(EnvBase):
         self._ignored: dict[str, int] = {}  # message counts of closed links
         self._flags: dict[str, torch.Tensor] = {}  # per-vehicle failsafe flags of the last step
         self.periods: list[float] = []  # measured tick-to-tick periods (s)
+        self.busy: list[float] = []  # per step: seconds of work (I/O, failsafes, observations)
+        self._slept = 0.0
         self.simulator = None  # set by with_simulator
         self.logger = logger
         self._log = None
@@ -654,6 +657,7 @@ class MAVLinkSwarmEnv(EnvBase):
         prev = self._state
         if prev is None:
             raise RuntimeError("step() called before reset()")
+        entered = time.monotonic()
         action = self._actions(tensordict)  # [V, dim], NaN kept for the failsafe
         now = self._poll()
         measured = self._measured()  # [V, 6]
@@ -679,6 +683,7 @@ class MAVLinkSwarmEnv(EnvBase):
             out.set((g, "reward"), rew[g])
         held = hold | ~active
         result = self._output(state, out, held, overrun, now)
+        self.busy.append(time.monotonic() - entered - self._slept)
         if self._log is not None:
             self._log.write(
                 "step",
@@ -792,6 +797,7 @@ class MAVLinkSwarmEnv(EnvBase):
     def _wait_for_tick(self) -> bool:
         """Sleep until the next tick of the ``rate_hz`` grid; ``True`` if it was already missed."""
         now = time.monotonic()
+        self._slept = 0.0
         if self._next_tick is None:
             self._next_tick = now + self.period
         overrun = now > self._next_tick
@@ -802,7 +808,8 @@ class MAVLinkSwarmEnv(EnvBase):
             tick = now
         else:
             time.sleep(self._next_tick - now)
-            tick = time.monotonic()  # when it actually woke (its jitter is measured)
+            tick = time.monotonic()
+            self._slept = tick - now  # when it actually woke (its jitter is measured)
             self._next_tick += self.period
         if self._last_tick is not None:
             self.periods.append(tick - self._last_tick)
@@ -888,13 +895,40 @@ class MAVLinkSwarmEnv(EnvBase):
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def command(
+        self, vehicle: int, command: int, *params: float, timeout: float | None = None
+    ) -> tuple[int | None, float]:
+        """Send one COMMAND_LONG to ``vehicle`` and wait for its ACK: ``(MAV_RESULT, seconds)``.
+
+        ``(None, timeout)`` when no ACK came within ``timeout`` (default ``ack_timeout``).
+        """
+        if not self._started:
+            raise RuntimeError("command() needs a started swarm: call reset() first")
+        if not 0 <= vehicle < self.num_vehicles:
+            raise ValueError(f"vehicle must lie in 0..{self.num_vehicles - 1}, got {vehicle}")
+        timeout = self.config.ack_timeout if timeout is None else timeout
+        link = self._links[vehicle]
+        sent = time.monotonic()
+        link.command(command, *params)
+        while time.monotonic() - sent < timeout:
+            link.poll(time.monotonic())
+            if command in link.acks:
+                return link.acks[command], time.monotonic() - sent
+            select.select([link.link.port], [], [], 0.001)
+        return None, timeout
+
     def status(self) -> dict[str, Any]:
         """Counters of failsafes and ignored messages, and the measured loop periods."""
         ignored = dict(self._ignored)
         for link in self._links:
             for k, c in link.counts.items():
                 ignored[k] = ignored.get(k, 0) + c
-        return {"failsafes": dict(self.counters), "ignored": ignored, "periods": list(self.periods)}
+        return {
+            "failsafes": dict(self.counters),
+            "ignored": ignored,
+            "periods": list(self.periods),
+            "busy": list(self.busy),
+        }
 
 
 _ENV_KWARGS = {"connections", "base_port", "host", "arena", "config", "log", "logger", "device"}

@@ -29,6 +29,7 @@ SMOKE = {
     "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
     "experts_latency": ["--quick", "--threads", "1"],
+    "mavlink_loop": ["--vehicles", "2", "--steps", "5", "--simulator", "thread", "--commands", "1"],
     "momix_throughput": ["--preset", "smoke", "--repeats", "1", "--threads", "1"],
     # {ckpt}: a TINY run's checkpoint (test_expert_control_compares_policy_and_expert)
     "expert_control": [
