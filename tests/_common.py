@@ -47,6 +47,7 @@ def make_cfg(*overrides: str, config_name: str = "config"):
 
 #: tiny cimorl-train runs shared by the test modules that need a trained checkpoint
 TINY_RUNS = {
+    "default": [],  # the default scenario (5 agents, 6 objectives) at TINY's sizes
     "cimorl": ["algo=cimorl", "env.options.n_agents=3", "env.options.n_consumers=2"],
     "momappo": [
         "algo=momappo",

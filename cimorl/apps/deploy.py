@@ -44,9 +44,16 @@ def _app(cfg: DictConfig) -> None:
             mavlink=plain["mavlink"],
         )
     names = score["objectives"]
-    lines = [f"{'objective':<14} {'flight':>10} {'simulated':>10}"]
-    for name, a, b in zip(names, score["flight_return"], score["simulated_return"], strict=True):
-        lines.append(f"{name:<14} {a:>10.4g} {b:>10.4g}")
+    lines = [f"{'objective':<14} {'flight':>10} {'replayed':>10} {'simulated':>10}"]
+    columns = (score["flight_return"], score["replayed_return"], score["simulated_return"])
+    for name, a, b, c in zip(names, *columns, strict=True):
+        lines.append(f"{name:<14} {a:>10.4g} {b:>10.4g} {c:>10.4g}")
+    gap = score["sim_to_real"]
+    lines.append(
+        "replayed: the simulated scenario stepped with the setpoints sent (position gap max "
+        f"{gap['position_error_max']:.3g}, mean {gap['position_error_mean']:.3g} arena units); "
+        "simulated: the policy closed loop in simulation from the same start"
+    )
     fails = {k: v for k, v in score["failsafes"].items() if v}
     print(
         "\n".join(lines)

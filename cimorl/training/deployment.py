@@ -5,8 +5,10 @@
 the decentralised policy (weight predictors with their own weights, the weight ODE limited to
 ``exchanges`` neighbour exchanges per control step; other algorithms from given ``weights``),
 and writes to ``out``: ``flight.jsonl`` (the flight log), ``score.json`` (per-objective team
-returns of the flight, next to the same policy from the same measured start in the simulated
-scenario, failsafe counts and loop timing) and ``trajectories.png``. ``dry_run`` flies the
+returns of the flight; next to them the same policy closed loop in the simulated scenario from
+the flight's measured start, and the simulated scenario stepped open loop with the setpoints the
+vehicles were sent, with its position gap to the flight: how well the simulator models these
+vehicles; failsafe counts and loop timing) and ``trajectories.png``. ``dry_run`` flies the
 shipped vehicle simulator on free loopback ports instead of real vehicles.
 """
 
@@ -24,6 +26,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cimorl._utils import scenario_of
 from cimorl.envs import FixedWeights
+from cimorl.envs.flight_log import read_flight_log
 from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkSwarmEnv
 from cimorl.errors import ConfigError
 from cimorl.training.checkpoint import load_checkpoint
@@ -83,6 +86,33 @@ def _team_return(td: TensorDict, groups: Sequence[str]) -> torch.Tensor:
     return rewards.sum(-3).mean(-2).reshape(-1, rewards.shape[-1])[0]
 
 
+def _open_loop(
+    config: Any, flown: TensorDict, log: Path, arena: ArenaBox
+) -> tuple[dict[str, float], TensorDict]:
+    """The simulated scenario stepped with the setpoints the vehicles were sent (holds included),
+    from the measured start: the position gap (arena units) and that replay's rollout."""
+    sim = make_env_factory(config.env)(1, 0)
+    sc = sim.scenario
+    steps = read_flight_log(log)["episodes"][-1]["steps"][: flown.shape[0]]
+    td = sim.reset(TensorDict({"state": flown[0]["state"].unsqueeze(0)}, [1]))
+    out, gaps = [], []
+    n = sc.group_size
+    for t, record in enumerate(steps):
+        ned = torch.tensor(record["setpoint"], dtype=torch.float64)
+        ref = arena.from_ned(ned, sc.dim).float().clamp(-1.0, 1.0)  # [V, dim]
+        for i, g in enumerate(sc.group_names):
+            td.set((g, "action"), ref[i * n : (i + 1) * n].unsqueeze(0))
+        stepped = sim.step(td)
+        out.append(stepped.select(*[("next", g, "reward") for g in sc.group_names]).clone())
+        td = stepped["next"].exclude(*[(g, "reward") for g in sc.group_names])
+        real = flown[t]["next", "state", "pos"]
+        gaps.append((td["state", "pos"][0] - real).norm(dim=-1).max())
+    gap = torch.stack(gaps)
+    sim.close()
+    summary = {"position_error_max": float(gap.max()), "position_error_mean": float(gap.mean())}
+    return summary, torch.stack(out, 1)[0]
+
+
 def deploy(
     checkpoint: Path | str,
     out: Path | str,
@@ -109,15 +139,16 @@ def deploy(
     from omegaconf import OmegaConf
 
     config = OmegaConf.create(state["config"])
+    steps = int(config.env.max_steps) if steps is None else int(steps)
+    if steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {steps}")
+    config.env.max_steps = steps  # the mission's length (the scenario truncates there)
     scenario = scenario_of(make_env_factory(config.env)(1, 0))
     if scenario is None:
         raise ConfigError(
             f"{path}: env {config.env.get('name')!r} is not a cimorl scenario; only scenarios "
             "(resource, attack_defend) can be flown over MAVLink"
         )
-    steps = int(config.env.max_steps) if steps is None else int(steps)
-    if steps < 1:
-        raise ConfigError(f"steps must be >= 1, got {steps}")
     try:
         box = ArenaBox(**{k: tuple(v) if k == "center" else v for k, v in (arena or {}).items()})
         options = dict(mavlink or {})
@@ -143,6 +174,7 @@ def deploy(
     twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
     twin = _rollout(twin_module, twin_env, td.shape[0], td[0]["state"].unsqueeze(0))
     twin_env.close()
+    gap, replayed = _open_loop(config, td, log, box)
     periods = torch.tensor(env.periods) if env.periods else torch.zeros(1)
     status = env.status()
     score = {
@@ -153,6 +185,8 @@ def deploy(
         "objectives": list(scenario.objective_names),
         "flight_return": _team_return(td, groups),
         "simulated_return": _team_return(twin, groups),
+        "replayed_return": _team_return(replayed, groups),
+        "sim_to_real": gap,
         "exchanges_per_step": exchanges if predicts else None,
         "weight_odes_limited": limited,
         "failsafes": status["failsafes"],

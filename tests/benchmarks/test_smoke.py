@@ -31,7 +31,7 @@ SMOKE = {
     "experts_latency": ["--quick", "--threads", "1"],
     "mavlink_loop": ["--vehicles", "2", "--steps", "5", "--simulator", "thread", "--commands", "1"],
     "momix_throughput": ["--preset", "smoke", "--repeats", "1", "--threads", "1"],
-    # {ckpt}: a TINY run's checkpoint (test_expert_control_compares_policy_and_expert)
+    # {ckpt}: the shared tiny default run (test_expert_control_compares_policy_and_expert)
     "expert_control": [
         "--checkpoint",
         "{ckpt}",
@@ -59,8 +59,16 @@ SMOKE = {
         "algo.expert.horizon=1",
     ],
     "train_throughput": ["--preset", "smoke", "--iterations", "1", "--profile"],
-    # no --checkpoint: it trains TINY into {tmp}/run first; rows for 1 and 2 substeps
-    "weight_exchange": ["--substeps", "2", "--quick", "--out", "{tmp}/run", *TINY],
+    # {ckpt}: the shared tiny default run (conftest's tiny_checkpoints); rows for 1 and 2 substeps
+    "weight_exchange": [
+        "--checkpoint",
+        "{ckpt}",
+        "--substeps",
+        "2",
+        "--quick",
+        "--out",
+        "{tmp}/run",
+    ],
     # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
     "quality_run": [
         "--frames",
@@ -76,12 +84,14 @@ SMOKE = {
 
 
 @pytest.mark.parametrize("name", sorted(set(SMOKE) - {"quality_run", "expert_control"}))
-def test_benchmark_runs(name, capsys, tmp_path):
+def test_benchmark_runs(name, capsys, tmp_path, tiny_checkpoints):
     import torch
 
     threads = torch.get_num_threads()
+    uses_ckpt = any("{ckpt}" in a for a in SMOKE[name])
+    ckpt = tiny_checkpoints["default"] if uses_ckpt else None  # trained once, on first use
     try:
-        _load(name).main([a.format(tmp=tmp_path) for a in SMOKE[name]])
+        _load(name).main([a.format(tmp=tmp_path, ckpt=ckpt) for a in SMOKE[name]])
     finally:
         torch.set_num_threads(threads)  # a benchmark sets its own
     out = capsys.readouterr().out
@@ -150,13 +160,8 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     assert module.criteria(run)["critic_front_points"] == 1
 
 
-def test_expert_control_compares_policy_and_expert(tmp_path, capsys):
-    from _common import make_cfg
-
-    from cimorl.training import train
-
-    train(make_cfg(), tmp_path / "run")
-    args = [a.format(ckpt=tmp_path / "run" / "checkpoint.pt") for a in SMOKE["expert_control"]]
+def test_expert_control_compares_policy_and_expert(tiny_checkpoints, capsys):
+    args = [a.format(ckpt=tiny_checkpoints["default"]) for a in SMOKE["expert_control"]]
     out = _load("expert_control").main(args)
     assert set(out) == {"policy", "expert (mppi)"}
     assert len(out["policy"]["normalised_mean"]) == 6

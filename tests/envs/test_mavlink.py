@@ -107,17 +107,18 @@ def test_reset_flies_every_vehicle_to_the_start_and_measures_it():
     assert torch.allclose(env.arena.to_ned(measured)[:, :2].float(), ned, atol=0.3)
 
 
-def test_a_tiny_flight_matches_the_simulated_scenario_and_replays_from_its_log(tmp_path):
-    """200 steps at 20 Hz, actions from a seeded generator: positions and returns against the
-    simulated scenario stepped with the same references from the same measured start."""
+def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_log(tmp_path):
+    """100 steps at 20 Hz, waypoints from a seeded generator: positions and returns against the
+    simulated scenario stepped with the same references from the same measured start (the
+    200-step flight of a trained policy: tests/training/test_deployment.py)."""
     log = tmp_path / "flight.jsonl"
     env = make_env(safety_radius=0.0, log=log)
     td = env.reset()
     gen = torch.Generator().manual_seed(0)
     target = torch.rand(3, 2, generator=gen) * 1.6 - 0.8
     start, actions, flown = td["state"].clone(), [], []
-    for t in range(200):
-        if t % 40 == 0:  # a new waypoint every 2 s: the vehicles move the whole time
+    for t in range(100):
+        if t % 25 == 0:  # a new waypoint every 1.25 s: the vehicles move the whole time
             target = torch.rand(3, 2, generator=gen) * 1.6 - 0.8
         actions.append(target)
         flown.append(step(env, target))
@@ -143,7 +144,7 @@ def test_a_tiny_flight_matches_the_simulated_scenario_and_replays_from_its_log(t
     )
     # the log holds enough to score the flight again
     record = read_flight_log(log)
-    assert [len(e["steps"]) for e in record["episodes"]] == [200]
+    assert [len(e["steps"]) for e in record["episodes"]] == [100]
     replayed = replay_rewards(record, env.scenario)[0]["agents"]
     assert torch.equal(replayed, torch.stack([r["agents", "reward"] for r in flown]))
     assert record["meta"]["objectives"] == list(env.scenario.objective_names)
@@ -255,20 +256,22 @@ def test_malformed_unknown_and_foreign_messages_are_ignored_and_counted():
 
 def test_start_up_refuses_a_vehicle_without_heartbeat_or_ack():
     base = free_ports(3)
-    config = MAVLinkConfig(heartbeat_timeout=1.5, ack_timeout=0.5)  # heartbeats come at 1 Hz
+    # the env listens before the swarm starts: the first heartbeats arrive at once
+    config = MAVLinkConfig(heartbeat_timeout=0.5, ack_timeout=0.5)
+    env = MAVLinkSwarmEnv("resource", base_port=base, config=config, **OPTIONS)
+    OPEN.append(env)
     with SimulatedSwarm(2, base):  # vehicle 2 does not exist
-        env = MAVLinkSwarmEnv("resource", base_port=base, config=config, **OPTIONS)
         with pytest.raises(MAVLinkStartupError, match="no HEARTBEAT") as err:
             env.reset()
         assert str(err.value).endswith(f"from vehicle 2 (udpin:127.0.0.1:{base + 2})")
-        env.close()
     base = free_ports(3)
-    with SimulatedSwarm(3, base) as swarm:
-        swarm.inject(1, "no_ack", seconds=10.0)
-        env = MAVLinkSwarmEnv("resource", base_port=base, config=config, **OPTIONS)
+    env = MAVLinkSwarmEnv("resource", base_port=base, config=config, **OPTIONS)
+    OPEN.append(env)
+    swarm = SimulatedSwarm(3, base)
+    swarm.states[1].faults["no_ack"] = time.monotonic() + 10.0  # from its very first command
+    with swarm:
         with pytest.raises(MAVLinkStartupError, match=r"vehicle 1 .* did not acknowledge set mode"):
             env.reset()
-        env.close()
         assert not any(s.armed for s in swarm.states)  # nothing was left armed
 
 

@@ -422,9 +422,12 @@ def test_disconnected_components_evolve_independently():
             20,
         )
         alone = [_rollout(module, *p, 20) for p in parts]
+    # float32 through 20 x 16 field evaluations: the joint 9 x 9 and the separate 4 x 4 / 5 x 5
+    # matmuls may round differently (2e-6 measured on an AMD EPYC); a leak between the
+    # components would be of the order of the states (0.1-1)
     for state in range(2):
         torch.testing.assert_close(
-            joint[state], torch.cat([a[state] for a in alone]), atol=1e-6, rtol=0
+            joint[state], torch.cat([a[state] for a in alone]), atol=1e-5, rtol=0
         )
 
 

@@ -107,8 +107,8 @@ def setpoint(link, x: float, y: float, z: float, system: int = 1) -> None:
 
 def test_a_vehicle_flies_to_its_setpoint_and_reports_at_50_hz():
     base = free_base(2)
+    links = [ground(base), ground(base + 1)]  # listening first: the first heartbeat arrives
     with SimulatedSwarm(2, base) as swarm:
-        links = [ground(base), ground(base + 1)]
         for i, link in enumerate(links):
             hb = expect(link, "HEARTBEAT")
             assert hb.get_srcSystem() == 1 + i and hb.type == M.MAV_TYPE_QUADROTOR
@@ -136,8 +136,8 @@ def test_a_vehicle_flies_to_its_setpoint_and_reports_at_50_hz():
 
 def test_commands_are_acknowledged_and_unknown_ones_refused():
     base = free_base(1)
+    link = ground(base)
     with SimulatedSwarm(1, base) as swarm:
-        link = ground(base)
         expect(link, "HEARTBEAT")
         assert (
             command(link, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3).result == M.MAV_RESULT_DENIED
@@ -158,8 +158,8 @@ def test_commands_are_acknowledged_and_unknown_ones_refused():
 
 def test_faults_drop_freeze_silence_delay_and_garbage():
     base = free_base(1)
+    link = ground(base)
     with SimulatedSwarm(1, base) as swarm:
-        link = ground(base)
         ready(link)
         swarm.inject(0, "drop", seconds=0.6)
         time.sleep(0.1)
@@ -204,25 +204,27 @@ def test_closing_releases_everything_and_the_ports_can_be_reused():
         SimulatedSwarm(1, base, telemetry_hz=10)
 
 
-def test_the_console_script_runs_a_swarm_and_stops_on_sigterm(tmp_path):
+def test_the_console_script_runs_a_swarm_an_env_flies_and_it_stops_on_sigterm(tmp_path):
+    """The simulator in its own process (as vehicles are): MAVLinkSwarmEnv starts it up, flies
+    a few steps and lands it; SIGTERM then stops it with exit code 0."""
+    from tensordict import TensorDict
+
+    from cimorl.envs.mavlink import MAVLinkConfig, MAVLinkSwarmEnv
+
     base = free_base(2)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cimorl.sim.mavlink_vehicle",
-            "--count",
-            "2",
-            "--base-port",
-            str(base),
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+    config = MAVLinkConfig(start_tolerance=5.0, heartbeat_timeout=60.0)  # torch imports first
+    env = MAVLinkSwarmEnv("resource", base_port=base, config=config, n_agents=2, n_consumers=2)
+    command = [sys.executable, "-m", "cimorl.sim.mavlink_vehicle", "--count", "2"]
+    proc = subprocess.Popen([*command, "--base-port", str(base)], stdout=subprocess.PIPE, text=True)
     try:
-        link = ground(base + 1)
-        assert expect(link, "HEARTBEAT", timeout=20).get_srcSystem() == 2
-        link.close()
+        with env:
+            td = env.reset()
+            assert [link.system for link in env._links] == [1, 2]
+            hover = TensorDict({"agents": {"action": td["state", "pos"].clone()}}, [])
+            for _ in range(5):
+                out = env.step(hover)["next"]
+            assert not out["agents", "holding"].any()
+        assert env.events[-1]["event"] == "shutdown" and env.events[-1]["unacknowledged"] == []
     finally:
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=20)
