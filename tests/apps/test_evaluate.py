@@ -18,7 +18,7 @@ from cimorl.apps.evaluate import main
 from cimorl.errors import ConfigError
 from cimorl.training import FILES, evaluate_checkpoint
 
-RUNS = TINY_RUNS  # both scenarios' regions in the trajectory plot; K = 4 and 2
+RUNS = {k: TINY_RUNS[k] for k in ("cimorl", "momappo", "momix")}  # both scenarios, K = 4 and 2
 EVAL = {"cimorl": {}, "momappo": {"eval_weights": 3, "eval_seed": 7}, "momix": {}}
 METRICS = ("hypervolume", "expected_utility", "sparsity", "spacing", "diversity")
 
