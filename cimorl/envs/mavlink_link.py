@@ -26,8 +26,14 @@ POSITION_ONLY = 0b0000_1101_1111_1000
 
 
 def _mavutil():
-    from pymavlink import mavutil
-
+    """pymavlink's ``mavutil``, or an error that says how to install it (the ``mavlink`` extra)."""
+    try:
+        from pymavlink import mavutil
+    except ModuleNotFoundError as err:
+        raise ModuleNotFoundError(
+            "the MAVLink face needs pymavlink: pip install -c constraints.txt -e '.[mavlink]' "
+            "(or pip install 'cimorl[mavlink]')"
+        ) from err
     return mavutil
 
 

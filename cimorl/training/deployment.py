@@ -14,6 +14,7 @@ shipped vehicle simulator on free loopback ports instead of real vehicles.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -27,7 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from cimorl._utils import scenario_of
 from cimorl.envs import FixedWeights
 from cimorl.envs.flight_log import read_flight_log
-from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkSwarmEnv
+from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkStartupError, MAVLinkSwarmEnv
 from cimorl.errors import ConfigError
 from cimorl.training.checkpoint import load_checkpoint
 from cimorl.training.envs import make_env_factory
@@ -131,10 +132,14 @@ def deploy(
     """Fly one mission of ``steps`` control steps with the checkpoint's policy; see the module.
 
     Raises:
-        ConfigError: not a checkpoint, a scenario without a MAVLink face, bad options.
-        MAVLinkStartupError: a vehicle was not ready (nothing is left flying).
+        ConfigError: not a checkpoint, a scenario without a MAVLink face, bad options, no
+            pymavlink, or a vehicle that was not ready at start-up (nothing is left flying).
     """
     path, out = Path(checkpoint), Path(out)
+    if importlib.util.find_spec("pymavlink") is None:
+        raise ConfigError(
+            "cimorl-deploy needs pymavlink: pip install -c constraints.txt -e '.[mavlink]'"
+        )
     state = load_checkpoint(path)
     from omegaconf import OmegaConf
 
@@ -168,7 +173,10 @@ def deploy(
         )
     with env:
         module, acting, predicts, limited = _acting(path, env, weights, exchanges)
-        td = _rollout(module, acting, steps)
+        try:
+            td = _rollout(module, acting, steps)
+        except MAVLinkStartupError as err:  # nothing is left flying: say it in one paragraph
+            raise ConfigError(f"{err}; check the vehicles and the connections") from None
     groups = scenario.group_names
     sim = make_env_factory(config.env)(1, 0)
     twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)

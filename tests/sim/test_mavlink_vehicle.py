@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,28 +16,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from cimorl.sim.mavlink_vehicle import MODES, SimulatedSwarm
+from cimorl.sim.mavlink_vehicle import free_ports as free_base
 
 M = mavutil.mavlink
 POSITION_ONLY = 0b110111111000  # SET_POSITION_TARGET_LOCAL_NED: x, y, z only
-
-
-def free_base(count: int) -> int:
-    """A base port with ``count`` free UDP ports after it."""
-    for _ in range(100):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP ports")
 
 
 OPEN: list = []  # ground links of the running test, closed by the fixture below

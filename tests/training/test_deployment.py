@@ -78,3 +78,27 @@ def test_the_console_form_takes_dry_run_as_a_flag(checkpoints, tmp_path, monkeyp
     printed = capsys.readouterr().out
     assert "consumer 1" in printed and "4 steps" in printed and str(tmp_path) in printed
     assert json.loads((tmp_path / "score.json").read_text())["dry_run"] is True
+
+
+def test_a_swarm_that_never_answers_is_one_paragraph_and_exit_code_2(
+    checkpoints, tmp_path, monkeypatch, caplog
+):
+    import logging
+
+    from cimorl.sim.mavlink_vehicle import free_ports
+
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    argv = [
+        f"checkpoint={checkpoints['cimorl']}",
+        f"out={tmp_path}",
+        f"base_port={free_ports(3)}",  # nobody there
+        "mavlink.heartbeat_timeout=0.3",
+    ]
+    monkeypatch.setattr(sys, "argv", ["cimorl-deploy", *argv, *quiet])
+    with (
+        caplog.at_level(logging.ERROR, logger="cimorl.apps.deploy"),
+        pytest.raises(SystemExit) as e,
+    ):
+        main()
+    assert e.value.code == 2
+    assert "no HEARTBEAT within 0.3 s from vehicle 0" in caplog.text
