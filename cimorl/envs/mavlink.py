@@ -293,14 +293,15 @@ class MAVLinkSwarmEnv(EnvBase):
             values = {k: _plain_value(x[v]) for k, x in detail.items()}
             self._event(kind, v, count=False, **values)
 
-    def _command_all(self, what: str, command: int, *params: float) -> None:
-        """Send ``command`` to every vehicle and wait for an ACCEPTED ack from each."""
+    def _await_acks(
+        self, vehicles: set[int], command: int, *params: float
+    ) -> tuple[dict[int, int], set[int]]:
+        """Send ``command`` to ``vehicles``, resent every 0.25 s until each answers (``IN_PROGRESS``
+        waits on) or ``ack_timeout`` passes: ``({vehicle: MAV_RESULT}, unanswered)``."""
         m = _mavutil().mavlink
-        pending = set(range(len(self._links)))
-        failed: dict[int, str] = {}
+        pending, results = set(vehicles), {}
         deadline = time.monotonic() + self.config.ack_timeout
-        resend = 0.0
-        tries = 0
+        resend, tries = 0.0, 0
         while pending and time.monotonic() < deadline:
             if time.monotonic() >= resend:
                 for v in pending:
@@ -311,17 +312,23 @@ class MAVLinkSwarmEnv(EnvBase):
             self._poll()
             for v in list(pending):
                 result = self._links[v].acks.get(command)
-                if result is None or result == m.MAV_RESULT_IN_PROGRESS:
-                    continue
-                pending.discard(v)
-                if result != m.MAV_RESULT_ACCEPTED:
-                    name = (
-                        m.enums["MAV_RESULT"][result].name
-                        if result in m.enums["MAV_RESULT"]
-                        else result
-                    )
-                    failed[v] = f"answered {what} with {name}"
-        for v in pending:
+                if result is not None and result != m.MAV_RESULT_IN_PROGRESS:
+                    results[v] = result
+                    pending.discard(v)
+        return results, pending
+
+    def _command_all(self, what: str, command: int, *params: float) -> None:
+        """Send ``command`` to every vehicle and require an ACCEPTED ack from each."""
+        m = _mavutil().mavlink
+        results, unanswered = self._await_acks(set(range(len(self._links))), command, *params)
+        failed: dict[int, str] = {}
+        for v, result in results.items():
+            if result != m.MAV_RESULT_ACCEPTED:
+                known = m.enums["MAV_RESULT"]
+                failed[v] = (
+                    f"answered {what} with {known[result].name if result in known else result}"
+                )
+        for v in unanswered:
             failed[v] = (
                 f"did not acknowledge {what} (COMMAND_LONG {command}) within "
                 f"{self.config.ack_timeout} s"
@@ -650,22 +657,9 @@ class MAVLinkSwarmEnv(EnvBase):
         try:
             if m is not None:
                 if self.config.shutdown == "land":
-                    deadline = time.monotonic() + self.config.ack_timeout
-                    pending = set(range(len(self._links)))
-                    resend = 0.0
-                    while pending and time.monotonic() < deadline:
-                        if time.monotonic() >= resend:
-                            for v in pending:
-                                if self._links[v].system is not None:
-                                    self._links[v].command(m.MAV_CMD_NAV_LAND)
-                            resend = time.monotonic() + 0.25
-                        time.sleep(0.005)
-                        self._poll()
-                        pending = {
-                            v
-                            for v in pending
-                            if self._links[v].acks.get(m.MAV_CMD_NAV_LAND) is None
-                        }
+                    known = {v for v, link in enumerate(self._links) if link.system is not None}
+                    _, unanswered = self._await_acks(known, m.MAV_CMD_NAV_LAND)
+                    pending = unanswered | (set(range(len(self._links))) - known)
                     self._event("shutdown", action="land", unacknowledged=sorted(pending))
                 else:
                     self._poll()

@@ -52,8 +52,6 @@ def set_exchanges(policy: torch.nn.Module, exchanges: int | None) -> int:
     found = 0
     for module in policy.modules():
         if isinstance(module, OpinionDynamicsWeights):
-            if not hasattr(module, "exchanges"):
-                raise ConfigError("this OpinionDynamicsWeights has no 'exchanges' option")
             module.exchanges = exchanges
             found += 1
     return found
