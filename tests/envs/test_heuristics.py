@@ -1,0 +1,88 @@
+"""The scripted reference controllers: decentralised, and better than random where they should be."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
+from cimorl.envs.heuristics import AttackDefendHeuristic, ResourceHeuristic
+from cimorl.training import MatchPolicy, play_match
+from cimorl.training.rollouts import UniformRandomPolicy, evaluate_fixed_weights
+
+STARTS = 16
+
+
+def _returns(policy, make_env, k: int) -> torch.Tensor:
+    """Team returns ``[K]`` over STARTS fixed starts (one weight: the scripts ignore it)."""
+    out = evaluate_fixed_weights(
+        make_env, policy, torch.full((1, k), 1.0 / k), 250, seed=0, episodes=STARTS
+    )
+    return out["returns"][0]
+
+
+def test_the_resource_script_beats_random_on_every_objective_it_can(one_thread):
+    make_env = lambda n: ResourceAssignmentEnv(num_envs=n, seed=0)  # noqa: E731
+    env = make_env(STARTS)
+    k = env.scenario.num_objectives
+    script = _returns(ResourceHeuristic(), make_env, k)
+    random = _returns(UniformRandomPolicy(env.full_action_spec, seed=0), make_env, k)
+    deliveries = env.scenario.config.n_consumers
+    assert (script[:deliveries] > random[:deliveries]).all(), (script, random)
+    assert script[deliveries] > random[deliveries]  # collision: random agents crowd
+    assert script[deliveries + 1] >= random[deliveries + 1] - 1e-6  # connectivity kept
+
+
+def _poisoned(td, group: str, agent: int):
+    """``td`` with every observation entry of agents other than ``agent`` replaced by noise."""
+    out = td.clone()
+    obs = out[group, "observation"]  # batch [E, N]
+    noise = obs.apply(
+        lambda v: torch.rand(v.shape) > 0.5 if v.dtype == torch.bool else torch.randn_like(v)
+    )
+    others = torch.arange(obs.batch_size[-1]) != agent
+    obs[:, others] = noise[:, others]
+    out.set((group, "observation"), obs)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("env", "script"),
+    [
+        (ResourceAssignmentEnv(num_envs=3, seed=1), ResourceHeuristic()),
+        (AttackDefendEnv(num_envs=3, seed=1), AttackDefendHeuristic(rush=0.4)),
+    ],
+    ids=["resource", "attack_defend"],
+)
+def test_an_agent_acts_from_its_own_observation_only(env, script):
+    td = env.rollout(20, script)[:, -1]  # some steps in, agents spread
+    group = env.scenario.group_names[0]
+    plain = td.exclude("state")  # no privileged state is needed
+    action = script(plain.clone())[group, "action"][:, 0]
+    other = script(_poisoned(plain, group, 0))[group, "action"][:, 0]
+    torch.testing.assert_close(other, action, rtol=0, atol=0)
+    assert (action.abs() <= 1).all()
+
+
+def test_the_attack_defend_script_beats_random_in_a_match(one_thread):
+    make_env = lambda n: AttackDefendEnv(num_envs=n, seed=2, n_teams=2, n_agents=3)  # noqa: E731
+    env = make_env(8)
+    script = MatchPolicy("scripted", AttackDefendHeuristic(rush=0.5))
+    random = MatchPolicy("random", UniformRandomPolicy(env.full_action_spec, seed=0))
+    result = play_match(make_env, [script, random], episodes=8, seed=0, max_steps=250)
+    totals = result.scores.sum(-1)  # the paper's score: home steps gained minus conceded
+    assert totals[0] > 0 > totals[1], result.scores
+    assert result.wins[0] > result.wins[1]
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: ResourceHeuristic(avoid_radius=0), "avoid_radius must be > 0, got 0"),
+        (lambda: ResourceHeuristic(keep_range=-1.0), "keep_range must be > 0 or None, got -1.0"),
+        (lambda: AttackDefendHeuristic(rush=1.5), r"rush must be in \[0, 1\], got 1.5"),
+    ],
+)
+def test_bad_parameters_are_named(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
