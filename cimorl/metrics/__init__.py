@@ -1,4 +1,4 @@
-"""Pareto-front metrics and Pareto-front approximation (paper Sec. VII, DESIGN §8).
+"""Pareto-front metrics and Pareto-front approximation (CIMORL paper Sec. VII).
 
 * :mod:`cimorl.metrics.indicators`: :func:`hypervolume`, :func:`sparsity`, :func:`spacing`,
   :func:`diversity`, :func:`cardinality`, :func:`expected_utility` and :func:`pareto_metrics`

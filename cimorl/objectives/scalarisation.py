@@ -1,12 +1,12 @@
 """Scalarisations of vector returns: augmented Tchebycheff, normalised deviation, linear sum.
 
-Conventions (all functions, paper Sec. III and Sec. IV-B):
+Conventions (all functions, CIMORL paper Sec. III and Sec. IV-B):
 
 * The last dim is the objective dim ``K``; ``weights`` lie on the simplex along it.
 * With ``agents=False`` (default) every ``[..., K]`` row is one objective vector and the result has
   the leading shape ``[...]``. With ``agents=True`` the second-to-last dim is the agent dim ``N``
-  (DESIGN §3: batch dims, then agents, then features), inputs are ``[*B, N, K]`` and the result
-  ``[*B]`` aggregates the team the way the paper does.
+  (batch dims, then agents, then features: docs/architecture.md), inputs are ``[*B, N, K]`` and
+  the result ``[*B]`` aggregates the team the way the paper does.
 * Leading dims broadcast (``torch.broadcast_shapes``); the objective dims must be equal, and a
   mismatch raises a ``ValueError`` that names both shapes.
 * Returns ``J`` are **maximised** and the Tchebycheff utility ``U`` is a quantity to **maximise**;
