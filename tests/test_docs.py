@@ -75,6 +75,7 @@ EXTERNAL = frozenset(
         # tensordict
         "TensorDict",
         "TensorDictModule",
+        "TensorDictModuleBase",
         # torch, gymnasium / PettingZoo, matplotlib, the standard library
         "Parameter",
         "Categorical",
@@ -115,7 +116,7 @@ _REPO_PATH = re.compile(r"(?:cimorl|tests|benchmarks|examples|docs|\.ci)(?:/[\w.
 _CAMEL = re.compile(r"[A-Z][A-Za-z0-9]*")
 #: a function name in code (``make_modules``), unlike a symbol of a formula (``sqrt``, ``L_w``)
 _SNAKE = re.compile(r"_?[a-z][a-z0-9]*(?:_[a-z0-9]+)+")
-_FILE_SUFFIXES = {"csv", "json", "jsonl", "md", "png", "pt", "toml", "txt", "yaml", "yml"}
+_FILE_SUFFIXES = {"cff", "csv", "json", "jsonl", "md", "png", "pt", "toml", "txt", "yaml", "yml"}
 
 
 @dataclass
@@ -223,6 +224,8 @@ def code_spans(text: str) -> list[tuple[int, str]]:
 def stale_reason(span: str, index: SourceIndex, root: Path = ROOT) -> str | None:
     """Why ``span`` names something the repo lacks, or ``None`` (it exists or is not a claim)."""
     span = span.strip()
+    if "." in span and (root / span).is_file():  # a file of the repository's root (CITATION.cff)
+        return None
     if _REPO_PATH.fullmatch(span) and "/" in span:
         return None if (root / span).exists() else f"no file or folder {span!r} in the repository"
     call = _CALL.fullmatch(span)

@@ -62,7 +62,7 @@ class CIMORLConfig(PPOConfig):
 
 @register("cimorl", CIMORLConfig)
 class CIMORL(PPOAlgorithm):
-    """CIMORL (Sec. IV–V): agents predict their weights with the opinion-dynamics ODE, Eq. (7).
+    """CIMORL (paper Sec. IV–V): agents predict their weights with the opinion-dynamics ODE, Eq. (7).
 
     The collector's policy runs encoder -> weight predictor -> Dirichlet sampler -> actor per
     group; the loss is :class:`~cimorl.objectives.CIMORLLoss` (PPO-clip on the worst weighted

@@ -1,4 +1,4 @@
-"""Expert-trained PPO variants (Sec. V): CIMORL-MPPI, CIMORL-TS and MOMAPPO-TS.
+"""Expert-trained PPO variants (CIMORL paper Sec. V): CIMORL-MPPI, CIMORL-TS and MOMAPPO-TS.
 
 The expert (``cimorl.experts``: MOMPPI or MONTS) plans from the privileged ``"state"`` of every
 collected frame in the algorithm's ``prepare``; the loss's expert term (Eq. (12), blended by α*

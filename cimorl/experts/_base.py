@@ -45,7 +45,7 @@ class Planner:
         archive: the Pareto archive whose utopia, nadir and normalisation score the plans (read
             at every call: a planner always plans with the current ones).
         gamma: discount of the imagined returns and of the leaf value.
-        risk: the conservatism ``p`` of the risk-sensitive ``V_max`` (Appendix, adversarial
+        risk: the conservatism ``p`` of the risk-sensitive ``V_max`` (the paper's Appendix, adversarial
             scenarios): with several groups each group's score adds ``p`` times the opponents'
             deviation from their nominal values (:meth:`team_scores`); no effect with one group.
     """

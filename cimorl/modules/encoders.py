@@ -1,4 +1,4 @@
-"""Permutation-invariant DeepSets encoders of the Appendix: observation sets -> objective features.
+"""Permutation-invariant DeepSets encoders (paper Appendix): observation sets -> objective features.
 
 Each scenario encoder turns one agent's observation (a nested TensorDict of masked sets) into
 objective-specific features ``[*B, N, K, F]`` and the preference embedding Ξ ``[*B, N, K]``

@@ -1,4 +1,4 @@
-"""The weight-conditioned Gaussian policy and the vector critic V(z, w) (Sec. IV-B, Appendix)."""
+"""The weight-conditioned Gaussian policy and the vector critic V(z, w) (paper Sec. IV-B, Appendix)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The Dirichlet weight sampler ``w ~ Dir(p_w)`` of Sec. IV-B (the distribution ``W(w | p_w)``)."""
+"""The Dirichlet weight sampler ``w ~ Dir(p_w)``, the distribution ``W(w | p_w)`` of Sec. IV-B."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The learnable parameters of the weight dynamics, Eq. (7), under the bounds the step-size check needs.
+"""The learnable parameters of the weight dynamics (paper Eq. (7)), bounded for the step-size check.
 
 :class:`BoundedDynamicsParameters` is the parameter half of
 :class:`~cimorl.modules.OpinionDynamicsWeights`: it creates the raw parameters from the initial

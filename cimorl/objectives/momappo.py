@@ -1,7 +1,7 @@
 """MOMAPPO (MOMAland's baseline) and MOMAPPO-TS: MAPPO on the linear scalarisation.
 
 :class:`MOMAPPOLoss` is :class:`~cimorl.objectives.ppo.MultiObjectivePPOLoss` whose scalarisation
-hook is the linear sum of the weighted vector advantage; the expert term of Eq. (12) turns it into
+hook is the linear sum of the weighted vector advantage; the expert term of the paper's Eq. (12) turns it into
 MOMAPPO-TS. There is no weight distribution and no archive: an app that keeps a front of the
 training values calls :func:`~cimorl.objectives.archive_values` itself.
 """

@@ -50,7 +50,7 @@ OVERRIDABLE = (
 
 
 def _stability(algorithm: Any, make_env: Any, cfg: Any) -> dict[str, Any]:
-    """Sec. VI's certificate of the trained policy (:func:`cimorl.stability.certify`), or why not.
+    """The paper's Sec. VI certificate of the policy (:func:`cimorl.stability.certify`), or why not.
 
     The region (score span, ``x1`` spread) is measured on a deterministic rollout of 2 envs and
     at most 100 steps from the evaluation seed.

@@ -1,8 +1,8 @@
 """Evaluation rollouts with the weights fixed per evaluation weight w*.
 
-Every method is evaluated the same way (Sec. VII): the policy is conditioned on a given weight
-vector instead of its own predicted one, one env per weight, so that the returns of all weights
-come from one batched rollout. The team return of a weight is the mean over agents (and teams
+Every method is evaluated the same way (CIMORL paper Sec. VII): the policy is conditioned on a
+given weight vector instead of its own predicted one, one env per weight, so that the returns of
+all weights come from one batched rollout. The team return of a weight is the mean over agents (and teams
 sharing the policy) of the episode's return vectors, undiscounted and discounted.
 """
 
