@@ -12,9 +12,12 @@ code span (`` `name` ``) outside fenced blocks and checks those that claim to li
   somewhere in ``cimorl/`` and its attributes are members of it (its methods, class attributes,
   ``self.x`` assignments, or those of its bases defined in cimorl);
 * a private name (``_clipped_surrogate``) and anything written as a call (``collector_kwargs()``,
-  ``make_modules(...)``) is defined somewhere in ``cimorl/``.
+  ``make_modules(...)``) is defined somewhere in ``cimorl/``;
+* a config key of a ``cimorl-train`` group (``algo.expert.kind``, ``model.conditioning``) is a key
+  of some YAML under ``cimorl/conf`` or a field of a config schema (``env.x`` may also be an
+  attribute of an env object, ``env.generator``).
 
-Everything else is left alone: config keys (``algo.gamma``), tensor keys (``expert_loc``), shell
+Everything else is left alone: bare words (``hypervolume``), tensor keys (``expert_loc``), shell
 commands, output files (``metrics.json``), symbols of the paper (``W_A``, ``So_Xi``), protocol
 names in capitals (``COMMAND_ACK``), and the third-party names in :data:`EXTERNAL`. Names are
 looked up in the sources with :mod:`ast` (nothing is imported), anywhere in the package, so that a
@@ -30,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "cimorl"
@@ -108,6 +112,11 @@ EXTERNAL_PACKAGES = frozenset(
 #: schemas, symbols of the paper's Alg. 1 (``Expand(n)``, ``Tree``) and of its equations (``Xi``)
 NOT_CODE = frozenset({"_schema", "Expand", "Tree", "Xi"})
 
+#: the config groups of ``cimorl-train``: ``algo.gamma`` names a key of one of them
+CONFIG_GROUPS = frozenset({"algo", "env", "experiment", "logger", "model"})
+#: config keys whose values are free-form mappings (their keys are options of what they build)
+FREE_FORM_KEYS = frozenset({"options", "kwargs", "weights"})
+
 _FENCE = re.compile(r"^\s*(```|~~~).*?^\s*\1\s*$", re.MULTILINE | re.DOTALL)
 _SPAN = re.compile(r"(?<!`)`([^`\n]+)`(?!`)")
 _DOTTED = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
@@ -133,12 +142,15 @@ class SourceIndex:
         modules: dotted module name -> names bound at its top level (definitions and imports).
         classes: class name -> one :class:`_ClassInfo` per class of that name.
         defined: every name defined anywhere (classes, functions, assignments, ``self.x``).
+        config_keys: every key of the YAML files under ``cimorl/conf`` (at any depth) and every
+            field of the package's config schemas (dataclasses named ``*Config``).
         py_files: base names of the repository's ``.py`` files.
     """
 
     modules: dict[str, set[str]] = field(default_factory=dict)
     classes: dict[str, list[_ClassInfo]] = field(default_factory=dict)
     defined: set[str] = field(default_factory=set)
+    config_keys: set[str] = field(default_factory=set)
     py_files: set[str] = field(default_factory=set)
 
     @classmethod
@@ -149,6 +161,8 @@ class SourceIndex:
             parts = path.relative_to(root).with_suffix("").parts
             name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
             index._add_module(name, ast.parse(path.read_text(), filename=str(path)))
+        for path in sorted((root / "cimorl" / "conf").rglob("*.yaml")):
+            index.config_keys |= _yaml_keys(yaml.safe_load(path.read_text()))
         index.py_files = {
             p.name
             for folder in ("cimorl", "tests", "benchmarks", "examples")
@@ -165,6 +179,13 @@ class SourceIndex:
                 self.defined.add(node.id if isinstance(node, ast.Name) else node.attr)
             if isinstance(node, ast.ClassDef):
                 self.classes.setdefault(node.name, []).append(_class_info(node))
+                dataclass = any(_base_name(d) == "dataclass" for d in node.decorator_list)
+                if dataclass and node.name.endswith("Config"):
+                    self.config_keys.update(
+                        s.target.id
+                        for s in node.body
+                        if isinstance(s, ast.AnnAssign) and isinstance(s.target, ast.Name)
+                    )
 
     def has_member(self, class_name: str, member: str, _seen: frozenset[str] = frozenset()) -> bool:
         """Whether some cimorl class ``class_name`` (or one of its cimorl bases) has ``member``."""
@@ -197,6 +218,17 @@ def _bound_names(body: list[ast.stmt]) -> set[str]:
     return names
 
 
+def _yaml_keys(data: object) -> set[str]:
+    if isinstance(data, dict):
+        keys = {str(k) for k in data}
+        for value in data.values():
+            keys |= _yaml_keys(value)
+        return keys
+    if isinstance(data, list):
+        return set().union(*map(_yaml_keys, data)) if data else set()
+    return set()
+
+
 def _class_info(node: ast.ClassDef) -> _ClassInfo:
     info = _ClassInfo(bases=[_base_name(b) for b in node.bases])
     info.members = _bound_names(node.body)
@@ -208,6 +240,8 @@ def _class_info(node: ast.ClassDef) -> _ClassInfo:
 
 
 def _base_name(node: ast.expr) -> str:
+    if isinstance(node, ast.Call):  # @dataclass(frozen=True)
+        node = node.func
     if isinstance(node, ast.Subscript):
         node = node.value
     if isinstance(node, ast.Attribute):
@@ -250,6 +284,8 @@ def stale_reason(span: str, index: SourceIndex, root: Path = ROOT) -> str | None
     head = parts[0]
     if head == "cimorl":
         return _resolve_package_path(parts, index)
+    if head in CONFIG_GROUPS and len(parts) > 1 and not call:
+        return _resolve_config_key(parts, index)
     if head in EXTERNAL or head in EXTERNAL_PACKAGES or head in NOT_CODE or hasattr(builtins, head):
         return None
     if call and parts[-1] in EXTERNAL:
@@ -273,6 +309,17 @@ def _resolve_package_path(parts: list[str], index: SourceIndex) -> str | None:
     if rest[0] not in index.modules[module]:
         return f"{rest[0]!r} is not defined or imported in module {module!r}"
     return _resolve_members(rest[0], rest[1:], index)
+
+
+def _resolve_config_key(parts: list[str], index: SourceIndex) -> str | None:
+    for key in parts[1:]:
+        if key in FREE_FORM_KEYS:
+            return None
+        # ``env.generator``: the docs also name attributes of an env object this way
+        attribute = parts[0] == "env" and (key in index.defined or key in EXTERNAL)
+        if key not in index.config_keys and not attribute:
+            return f"no config key {key!r} in cimorl/conf or the config dataclasses"
+    return None
 
 
 def _resolve_members(owner: str, members: list[str], index: SourceIndex) -> str | None:
@@ -311,9 +358,9 @@ def test_the_checker_flags_stale_names_and_leaves_the_rest(index: SourceIndex) -
         [
             "The loss calls `_clipped_surrogate_gone` and `ParetoArchive.no_such_method`;",
             "see `cimorl/envs/no_such_file.py`, `cimorl.modules.NoSuchWeights`, `NoSuchClass`,",
-            "`make_nothing(x, y)`, `missing_file.py`.",
+            "`make_nothing(x, y)`, `missing_file.py`, `model.no_such_option`.",
             "Fine: `cimorl/envs/resource.py`, `cimorl.modules.OpinionDynamicsWeights`,",
-            "`ParetoArchive.regret`, `make_modules(env)`, `algo.gamma`, `expert_loc`, `W_A`,",
+            "`ParetoArchive.regret`, `make_modules(env)`, `algo.expert.kind`, `expert_loc`, `W_A`,",
             "`metrics.json`, `COMMAND_ACK`, `TensorDict.from_modules`, `cimorl-train seed=3`.",
             "```python",
             "`_ignored_in_a_fence`",
@@ -330,6 +377,7 @@ def test_the_checker_flags_stale_names_and_leaves_the_rest(index: SourceIndex) -
         "NoSuchClass",
         "make_nothing(x, y)",
         "missing_file.py",
+        "model.no_such_option",
     ]
     assert problems[0].startswith("line 1: ")
     assert problems[-1].startswith("line 3: ")
