@@ -17,6 +17,9 @@ code span (`` `name` ``) outside fenced blocks and checks those that claim to li
   of some YAML under ``cimorl/conf`` or a field of a config schema (``env.x`` may also be an
   attribute of an env object, ``env.generator``).
 
+Links (``[text](target)``) must stay inside the repository and reach an existing file, and a
+``#anchor`` a heading of the page it names; a code span that starts with ``../`` points outside.
+
 Everything else is left alone: bare words (``hypervolume``), tensor keys (``expert_loc``), shell
 commands, output files (``metrics.json``), symbols of the paper (``W_A``, ``So_Xi``), protocol
 names in capitals (``COMMAND_ACK``), and the third-party names in :data:`EXTERNAL`. Names are
@@ -118,6 +121,8 @@ CONFIG_GROUPS = frozenset({"algo", "env", "experiment", "logger", "model"})
 FREE_FORM_KEYS = frozenset({"options", "kwargs", "weights"})
 
 _FENCE = re.compile(r"^\s*(```|~~~).*?^\s*\1\s*$", re.MULTILINE | re.DOTALL)
+_LINK = re.compile(r"\]\(([^)\s]+)\)")
+_HEADING = re.compile(r"^#{1,6}\s+(.+?)\s*#*\s*$", re.MULTILINE)
 _SPAN = re.compile(r"(?<!`)`([^`\n]+)`(?!`)")
 _DOTTED = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
 _CALL = re.compile(rf"({_DOTTED.pattern})\(.*\)")
@@ -249,15 +254,56 @@ def _base_name(node: ast.expr) -> str:
     return node.id if isinstance(node, ast.Name) else ""
 
 
+def _unfenced(text: str) -> str:
+    """``text`` with fenced code blocks blanked (their line count kept)."""
+    return _FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), text)
+
+
 def code_spans(text: str) -> list[tuple[int, str]]:
     """``(line, span)`` for every inline code span of Markdown ``text`` outside fenced blocks."""
-    blanked = _FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), text)
+    blanked = _unfenced(text)
     return [(blanked.count("\n", 0, m.start()) + 1, m.group(1)) for m in _SPAN.finditer(blanked)]
+
+
+def anchors(text: str) -> set[str]:
+    """The ``#anchors`` GitHub gives the headings of Markdown ``text``."""
+    slugs = set()
+    for heading in _HEADING.findall(_unfenced(text)):
+        slug = re.sub(r"[^\w\- ]", "", heading.replace("`", "").lower()).replace(" ", "-")
+        slugs.add(slug)
+    return slugs
+
+
+def link_problems(text: str, page: Path, root: Path = ROOT) -> list[str]:
+    """``"line N: (target): reason"`` for every link of ``text`` (read as ``page``) that is broken."""
+    problems = []
+    blanked = _unfenced(text)
+    for match in _LINK.finditer(blanked):
+        target = match.group(1)
+        if re.match(r"[a-z][a-z0-9+.-]*:", target):  # https:, mailto:
+            continue
+        path, _, anchor = target.partition("#")
+        where = (page.parent / path).resolve()
+        reason = None
+        if not path:  # an anchor of this page
+            reason = None if anchor in anchors(text) else f"no heading with the anchor #{anchor}"
+        elif not where.is_relative_to(root.resolve()):
+            reason = "points outside the repository"
+        elif not where.exists():
+            reason = "no such file"
+        elif anchor and where.suffix == ".md" and anchor not in anchors(where.read_text()):
+            reason = f"no heading with the anchor #{anchor}"
+        if reason:
+            line = blanked.count("\n", 0, match.start()) + 1
+            problems.append(f"line {line}: ({target}): {reason}")
+    return problems
 
 
 def stale_reason(span: str, index: SourceIndex, root: Path = ROOT) -> str | None:
     """Why ``span`` names something the repo lacks, or ``None`` (it exists or is not a claim)."""
     span = span.strip()
+    if span.startswith("../"):
+        return "points outside the repository"
     if "." in span and (root / span).is_file():  # a file of the repository's root (CITATION.cff)
         return None
     if _REPO_PATH.fullmatch(span) and "/" in span:
@@ -353,6 +399,33 @@ def test_every_name_the_docs_place_in_cimorl_exists(page: Path, index: SourceInd
     )
 
 
+@pytest.mark.parametrize("page", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_link_of_the_docs_stays_in_the_repository_and_arrives(page: Path) -> None:
+    problems = link_problems(page.read_text(), page)
+    assert not problems, f"{page.relative_to(ROOT)} has broken links:\n" + "\n".join(problems)
+
+
+def test_the_link_check_flags_outside_missing_and_unanchored_targets() -> None:
+    page = ROOT / "docs" / "example.md"
+    text = "\n".join(
+        [
+            "# A heading, with `code`",
+            "[out](../../elsewhere/DESIGN.md) [gone](no_such_page.md)",
+            "[bad anchor](architecture.md#no-such-section) [web](https://example.org/x)",
+            "[fine](architecture.md#tensors-and-keys) [here](#a-heading-with-code) [no](#nowhere)",
+            "[also fine](../cimorl/envs/resource.py) ![img](tchebycheff_front.png)",
+        ]
+    )
+    problems = link_problems(text, page)
+    assert [p.split(": ")[0] + ": " + p.split("): ")[1] for p in problems] == [
+        "line 2: points outside the repository",
+        "line 2: no such file",
+        "line 3: no heading with the anchor #no-such-section",
+        "line 4: no heading with the anchor #nowhere",
+    ]
+    assert anchors(text) == {"a-heading-with-code"}
+
+
 def test_the_checker_flags_stale_names_and_leaves_the_rest(index: SourceIndex) -> None:
     text = "\n".join(
         [
@@ -381,6 +454,7 @@ def test_the_checker_flags_stale_names_and_leaves_the_rest(index: SourceIndex) -
     ]
     assert problems[0].startswith("line 1: ")
     assert problems[-1].startswith("line 3: ")
+    assert stale_reason("../shared/notes.md", index) == "points outside the repository"
 
 
 def test_a_name_bound_in_another_module_is_not_importable_from_this_one(
