@@ -463,3 +463,17 @@ def test_a_name_bound_in_another_module_is_not_importable_from_this_one(
     # OpinionDynamicsWeights is defined in the package, but cimorl.envs does not provide it
     assert stale_reason("cimorl.envs.OpinionDynamicsWeights", index) is not None
     assert stale_reason("OpinionDynamicsWeights", index) is None
+
+
+def test_the_citation_file_and_the_readme_cite_the_same_paper() -> None:
+    cff = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert cff["cff-version"] == "1.2.0"
+    assert {"message", "title", "authors", "type"} <= set(cff)
+    paper = cff["preferred-citation"]
+    readme = (ROOT / "README.md").read_text()
+    bibtex = re.search(r"```bibtex\n(.*?)```", readme, re.DOTALL)
+    assert bibtex, "README.md has no ```bibtex block (section Citing)"
+    title = re.search(r"title\s*=\s*\{(.*?)\},", bibtex.group(1)).group(1)
+    assert paper["title"] == title
+    families = [a["family-names"] for a in paper["authors"]]
+    assert all(name in bibtex.group(1) for name in families), families
