@@ -477,3 +477,16 @@ def test_the_citation_file_and_the_readme_cite_the_same_paper() -> None:
     assert paper["title"] == title
     families = [a["family-names"] for a in paper["authors"]]
     assert all(name in bibtex.group(1) for name in families), families
+
+
+def test_every_doc_page_the_sources_point_to_exists() -> None:
+    """Docstrings, comments and configs that send the reader to ``docs/...`` name real files."""
+    missing = []
+    for folder in ("cimorl", "benchmarks", "examples"):
+        for path in sorted((ROOT / folder).rglob("*")):
+            if path.suffix not in {".py", ".yaml"}:
+                continue
+            for match in re.finditer(r"docs/[\w./-]*\w", path.read_text()):
+                if not (ROOT / match.group(0)).exists():
+                    missing.append(f"{path.relative_to(ROOT)}: {match.group(0)}")
+    assert not missing, "pointers to doc pages that do not exist:\n" + "\n".join(missing)
