@@ -410,7 +410,7 @@ def test_the_link_check_flags_outside_missing_and_unanchored_targets() -> None:
     text = "\n".join(
         [
             "# A heading, with `code`",
-            "[out](../../elsewhere/DESIGN.md) [gone](no_such_page.md)",
+            "[out](../../elsewhere/notes.md) [gone](no_such_page.md)",
             "[bad anchor](architecture.md#no-such-section) [web](https://example.org/x)",
             "[fine](architecture.md#tensors-and-keys) [here](#a-heading-with-code) [no](#nowhere)",
             "[also fine](../cimorl/envs/resource.py) ![img](tchebycheff_front.png)",
@@ -454,7 +454,7 @@ def test_the_checker_flags_stale_names_and_leaves_the_rest(index: SourceIndex) -
     ]
     assert problems[0].startswith("line 1: ")
     assert problems[-1].startswith("line 3: ")
-    assert stale_reason("../shared/notes.md", index) == "points outside the repository"
+    assert stale_reason("../outside/notes.md", index) == "points outside the repository"
 
 
 def test_a_name_bound_in_another_module_is_not_importable_from_this_one(
