@@ -13,6 +13,7 @@ from cimorl.envs.discrete import (
     compass_directions,
     compass_reference,
 )
+from cimorl.envs.heuristics import AttackDefendHeuristic, ResourceHeuristic
 from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkStartupError, MAVLinkSwarmEnv
 from cimorl.envs.pettingzoo_env import MOPettingZooWrapper, ScenarioParallelEnv
 from cimorl.envs.pettingzoo_factory import make_pettingzoo_env
@@ -29,6 +30,7 @@ __all__ = [
     "ArenaBox",
     "AttackDefendConfig",
     "AttackDefendEnv",
+    "AttackDefendHeuristic",
     "AttackDefendParallelEnv",
     "AttackDefendScenario",
     "CompassActions",
@@ -46,6 +48,7 @@ __all__ = [
     "ResourceAssignmentEnv",
     "ResourceAssignmentParallelEnv",
     "ResourceAssignmentScenario",
+    "ResourceHeuristic",
     "Scenario",
     "ScenarioEnv",
     "ScenarioParallelEnv",
