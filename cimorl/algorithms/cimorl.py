@@ -19,7 +19,7 @@ from cimorl.algorithms.registry import register
 from cimorl.errors import ConfigError
 from cimorl.modules import CIMORLModules
 from cimorl.objectives import CIMORLLoss
-from cimorl.objectives.cimorl import _checked_preference
+from cimorl.objectives.cimorl import checked_preference
 
 __all__ = ["CIMORL", "CIMORLConfig"]
 
@@ -106,7 +106,7 @@ class CIMORL(PPOAlgorithm):
         if p is None:
             return None
         try:
-            return _checked_preference(torch.as_tensor(p, dtype=torch.float32), self.num_objectives)
+            return checked_preference(torch.as_tensor(p, dtype=torch.float32), self.num_objectives)
         except (TypeError, ValueError) as err:
             raise ConfigError(f"algo.preference ({group}): {err}") from None
 

@@ -23,7 +23,7 @@ from cimorl.objectives.scalarisation import worst_objective
 from cimorl.objectives.surrogate import clipped_surrogate, standardise
 from cimorl.objectives.utils import ARCHIVE_POINTS, archive_values, keep_out_of_state_dict
 
-__all__ = ["CIMORLLoss"]
+__all__ = ["CIMORLLoss", "checked_preference"]
 
 ArchiveSource = Literal["value", "value_target"]
 
@@ -219,7 +219,7 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
         self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
         k = archive.num_objectives
-        self.register_buffer("preference", _checked_preference(preference, k).to(device))
+        self.register_buffer("preference", checked_preference(preference, k).to(device))
         if preference_coeff < 0:
             raise ValueError(f"preference_coeff must be >= 0, got {preference_coeff}")
         self.register_coeff_buffer("preference_coeff", float(preference_coeff), device=device)
@@ -389,9 +389,20 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         out.set("weights_kl_approx", self._mean(kl, mask))
 
 
-def _checked_preference(preference: Tensor | None, k: int) -> Tensor:
-    """The preference prior ``[K]`` (every agent) or ``[N, K]`` (per agent), rows on the simplex
-    (an empty tensor: no prior)."""
+def checked_preference(preference: Tensor | None, k: int) -> Tensor:
+    """The preference prior ``[K]`` (every agent) or ``[N, K]`` (per agent), rows on the simplex.
+
+    The loss and the algorithm's config both validate a prior with it, so that both refuse the
+    same inputs with the same message.
+
+    Args:
+        preference: the prior, or ``None`` (no prior: an empty tensor is returned).
+        k: the number of objectives ``K``.
+
+    Raises:
+        ValueError: naming the shape received when it is not ``[K]`` / ``[N, K]``, or the values
+            when a row is negative, not finite or does not sum to 1.
+    """
     if preference is None:
         return torch.empty(0)
     p = torch.as_tensor(preference, dtype=torch.float32)
