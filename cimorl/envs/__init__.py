@@ -1,6 +1,5 @@
 """Scenarios as pure batched tensor functions, with TorchRL and PettingZoo faces."""
 
-from cimorl.envs._common import LeafSpec, PDDynamics, Scenario
 from cimorl.envs.attack_defend import (
     AttackDefendConfig,
     AttackDefendEnv,
@@ -22,10 +21,13 @@ from cimorl.envs.resource import (
     ResourceAssignmentParallelEnv,
     ResourceAssignmentScenario,
 )
+from cimorl.envs.scenario import LEAF_MOTIONS, LeafSpec, Scenario
 from cimorl.envs.torchrl_env import ScenarioEnv
 from cimorl.envs.transforms import EpisodeWeights, FixedWeights, FullAdjacency
+from cimorl.sim.dynamics import PDDynamics
 
 __all__ = [
+    "LEAF_MOTIONS",
     "ArenaBox",
     "AttackDefendConfig",
     "AttackDefendEnv",

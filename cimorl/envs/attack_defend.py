@@ -25,7 +25,7 @@ Only agents alive after the step receive a nonzero reward (a destroyed agent get
 in which it is destroyed on).
 
 **Step** = ``events(state, dynamics(state, actions))``. ``dynamics``: alive agents follow the PD
-double integrator (:class:`~cimorl.envs._geometry.PDDynamics`) towards their position
+double integrator (:class:`~cimorl.sim.dynamics.PDDynamics`) towards their position
 reference; agents that are not alive do not move (position frozen, velocity 0, their actions
 ignored). ``events``: at the new positions, every alive agent with an alive opponent (any other
 team) closer than ``destroy_radius`` is destroyed and stops (velocity 0); destruction is
@@ -59,18 +59,13 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from cimorl.envs._common import (
-    LeafSpec,
-    PDDynamics,
-    Scenario,
-    check_single,
-    motion,
-    pairwise_distance,
-    scenario_from,
-)
+from cimorl.envs._common import motion, scenario_from
+from cimorl.envs._geometry import pairwise_distance
 from cimorl.envs.configs import AttackDefendConfig
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
+from cimorl.envs.scenario import LeafSpec, Scenario, check_single
 from cimorl.envs.torchrl_env import ScenarioEnv
+from cimorl.sim.dynamics import PDDynamics
 
 __all__ = [
     "AttackDefendConfig",

@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from cimorl.envs._common import Scenario
+from cimorl.envs.scenario import Scenario
 
 __all__ = ["FlightLog", "read_flight_log", "replay_rewards"]
 
@@ -106,8 +106,8 @@ def read_flight_log(path: Path | str) -> dict[str, Any]:
 def replay_rewards(log: dict[str, Any], scenario: Scenario) -> list[dict[str, torch.Tensor]]:
     """Per episode, each group's rewards ``[T, n, K]`` recomputed from the logged motion.
 
-    The scenario's :meth:`~cimorl.envs._common.Scenario.events` and
-    :meth:`~cimorl.envs._common.Scenario.reward` run on the logged start state and, step by step,
+    The scenario's :meth:`~cimorl.envs.scenario.Scenario.events` and
+    :meth:`~cimorl.envs.scenario.Scenario.reward` run on the logged start state and, step by step,
     on the measured arena positions and velocities: what the flight was scored with.
     """
     episodes = []

@@ -10,31 +10,18 @@ composes them.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
-__all__ = ["POSITION_ONLY", "ArenaBox", "MAVLinkConfig", "MAVLinkStartupError", "VehicleLink"]
+from cimorl.sim.mavlink_wire import mavutil
 
-os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing (pymavlink reads it at import)
+__all__ = ["POSITION_ONLY", "ArenaBox", "MAVLinkConfig", "MAVLinkStartupError", "VehicleLink"]
 
 #: SET_POSITION_TARGET_LOCAL_NED type mask: use x, y, z; ignore velocity, acceleration, yaw, rate
 POSITION_ONLY = 0b0000_1101_1111_1000
-
-
-def _mavutil():
-    """pymavlink's ``mavutil``, or an error that says how to install it (the ``mavlink`` extra)."""
-    try:
-        from pymavlink import mavutil
-    except ModuleNotFoundError as err:
-        raise ModuleNotFoundError(
-            "the MAVLink face needs pymavlink: pip install -c constraints.txt -e '.[mavlink]' "
-            "(or pip install 'cimorl[mavlink]')"
-        ) from err
-    return mavutil
 
 
 class MAVLinkStartupError(RuntimeError):
@@ -189,7 +176,7 @@ class VehicleLink:
             return
         self.last_message = now
         if kind == "HEARTBEAT":
-            m = _mavutil().mavlink
+            m = mavutil().mavlink
             self.armed = bool(msg.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
         elif kind == "LOCAL_POSITION_NED":
             if self.boot_ms is not None and msg.time_boot_ms <= self.boot_ms:
@@ -219,7 +206,7 @@ class VehicleLink:
 
     def setpoint(self, ned: Sequence[float], boot_ms: int) -> None:
         """A position-only SET_POSITION_TARGET_LOCAL_NED."""
-        m = _mavutil().mavlink
+        m = mavutil().mavlink
         x, y, z = (float(v) for v in ned)
         self.link.mav.set_position_target_local_ned_send(
             boot_ms, self.system or 0, 1, m.MAV_FRAME_LOCAL_NED, POSITION_ONLY,

@@ -13,7 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Unbounded
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
-from cimorl.envs._common import LeafSpec, Scenario
+from cimorl.envs.scenario import LeafSpec, Scenario
 
 __all__ = ["MOPettingZooWrapper", "ScenarioParallelEnv"]
 
@@ -50,8 +50,8 @@ class ScenarioParallelEnv(ParallelEnv):
     for TorchRL (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
 
     ``reset(options={"state": td})`` continues from a given privileged state (batch ``[1]``),
-    checked by :meth:`~cimorl.envs._common.Scenario.validate_state`. Observations are built by
-    :meth:`~cimorl.envs._common.Scenario.observation_from_state`, as in the TorchRL face. Actions
+    checked by :meth:`~cimorl.envs.scenario.Scenario.validate_state`. Observations are built by
+    :meth:`~cimorl.envs.scenario.Scenario.observation_from_state`, as in the TorchRL face. Actions
     are numpy arrays cast to ``float32`` (gymnasium's ``Box`` convention).
 
     Args:

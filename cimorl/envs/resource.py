@@ -23,19 +23,13 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from cimorl.envs._common import (
-    LeafSpec,
-    PairDifference,
-    PairSum,
-    PDDynamics,
-    Scenario,
-    check_single,
-    motion,
-    scenario_from,
-)
+from cimorl.envs._common import motion, scenario_from
+from cimorl.envs._geometry import PairDifference, PairSum
 from cimorl.envs.configs import ResourceAssignmentConfig
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
+from cimorl.envs.scenario import LeafSpec, Scenario, check_single
 from cimorl.envs.torchrl_env import ScenarioEnv
+from cimorl.sim.dynamics import PDDynamics
 
 __all__ = [
     "ResourceAssignmentConfig",
@@ -152,7 +146,7 @@ class ResourceAssignmentScenario(Scenario):
             "velocity": LeafSpec((d,)),
             "position": LeafSpec((d,), low=-1.0, high=1.0),
             "consumers/rel_pos": LeafSpec((k, d), low=-2.0, high=2.0),
-            "consumers/resources": LeafSpec((k, r), low=0.0),
+            "consumers/resources": LeafSpec((k, r), low=0.0, motion="none"),  # at deliveries
             "teammates/rel_pos": LeafSpec((n - 1, d), low=-2.0, high=2.0),
             "teammates/mask": LeafSpec((n - 1,), torch.bool),
         }

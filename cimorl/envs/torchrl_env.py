@@ -1,4 +1,4 @@
-"""TorchRL face of a :class:`~cimorl.envs._common.Scenario`: a batched, device-aware ``EnvBase``."""
+"""TorchRL face of a :class:`~cimorl.envs.scenario.Scenario`: a batched, device-aware ``EnvBase``."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from cimorl.envs._common import LeafSpec, Scenario
+from cimorl.envs.scenario import LeafSpec, Scenario
 
 __all__ = ["ScenarioEnv", "scenario_specs"]
 
@@ -92,10 +92,10 @@ class ScenarioEnv(EnvBase):
     the privileged simulator state (for experts only); ``"done"``/``"terminated"``/``"truncated"``
     ``[num_envs, 1]``. Scenarios where agents can drop out also write ``(g, "mask")``
     ``[num_envs, n]``. Every output but the rewards is
-    :meth:`~cimorl.envs._common.Scenario.observation_from_state` of the new state.
+    :meth:`~cimorl.envs.scenario.Scenario.observation_from_state` of the new state.
 
     ``reset`` accepts a TensorDict holding a ``"state"`` and continues from it exactly (planners
-    branch this way) after :meth:`~cimorl.envs._common.Scenario.validate_state` (keys, shapes,
+    branch this way) after :meth:`~cimorl.envs.scenario.Scenario.validate_state` (keys, shapes,
     dtypes, finite values, bounds: a ``ValueError`` names the leaf and the rule); envs whose given
     state has already ended (terminated or truncated) start a new episode instead, which is what
     a collector's reset after ``done`` needs. With ``"_reset"``, only the flagged envs are touched.

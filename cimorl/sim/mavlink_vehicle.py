@@ -3,7 +3,7 @@
 No ArduPilot / PX4 SITL installs here, so the project ships its own vehicles: real MAVLink 2
 messages (pymavlink, the common dialect) over loopback UDP, one socket per vehicle, all vehicles
 of a :class:`SimulatedSwarm` stepped together (one batched ``[N, 3]`` PD step, the simulator's
-:class:`~cimorl.envs.PDDynamics`, so that sim-to-"real" differences are measurable).
+:class:`~cimorl.sim.dynamics.PDDynamics`, so that sim-to-"real" differences are measurable).
 
 Each vehicle (system id ``1 + i``, component 1) sends to ``127.0.0.1:base_port + i`` (where the
 ground side listens, ``udpin:127.0.0.1:<port>``) and answers on the same socket:
@@ -25,7 +25,6 @@ x north, y east, z down (z = -altitude); the ground is z = 0.
 from __future__ import annotations
 
 import argparse
-import os
 import random
 import select
 import signal
@@ -36,11 +35,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-from cimorl.envs import PDDynamics
+from cimorl.sim.dynamics import PDDynamics
+from cimorl.sim.mavlink_wire import connect, mavutil
 
 __all__ = ["FAULTS", "SimulatedSwarm", "VehicleState", "free_ports", "main"]
-
-os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing (pymavlink reads it at import)
 
 #: the faults :meth:`SimulatedSwarm.inject` knows
 FAULTS = ("drop", "delay", "garbage", "freeze", "silent", "no_ack")
@@ -67,12 +65,6 @@ def free_ports(count: int, host: str = "127.0.0.1", tries: int = 200) -> int:
             for sock in socks:
                 sock.close()
     raise RuntimeError(f"no {count} consecutive free UDP ports on {host} after {tries} tries")
-
-
-def _mavlink():
-    from pymavlink import mavutil
-
-    return mavutil
 
 
 @dataclass
@@ -145,14 +137,12 @@ class SimulatedSwarm:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> SimulatedSwarm:
         """Open one socket per vehicle and start stepping."""
-        mavutil = _mavlink()
         try:
             for i in range(self.count):
-                link = mavutil.mavlink_connection(
+                link = connect(
                     f"udpout:127.0.0.1:{self.base_port + i}",
                     source_system=1 + i,
                     source_component=1,
-                    dialect="common",
                 )
                 self._links.append(link)
         except Exception:
@@ -273,8 +263,7 @@ class SimulatedSwarm:
                 link.mav.local_position_ned_send(ms, *p, *v)
 
     def _heartbeat(self, now: float) -> None:
-        mavutil = _mavlink()
-        m = mavutil.mavlink
+        m = mavutil().mavlink
         with self._lock:
             for link, s in zip(self._links, self.states, strict=True):
                 if self._active(s, "drop", now) or self._active(s, "silent", now):
@@ -302,8 +291,7 @@ class SimulatedSwarm:
                     self._handle(i, link, msg)
 
     def _handle(self, i: int, link, msg) -> None:
-        mavutil = _mavlink()
-        m = mavutil.mavlink
+        m = mavutil().mavlink
         s = self.states[i]
         kind = msg.get_type()
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
@@ -338,7 +326,7 @@ class SimulatedSwarm:
                 link.mav.command_ack_send(msg.command, result)
 
     def _command(self, i: int, msg) -> int:
-        m = _mavlink().mavlink
+        m = mavutil().mavlink
         s = self.states[i]
         if msg.command == m.MAV_CMD_COMPONENT_ARM_DISARM:
             s.armed = msg.param1 >= 0.5

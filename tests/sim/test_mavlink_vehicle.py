@@ -199,7 +199,7 @@ def test_the_console_script_runs_a_swarm_an_env_flies_and_it_stops_on_sigterm(tm
     try:
         with env:
             td = env.reset()
-            assert [link.system for link in env._links] == [1, 2]
+            assert [link.system for link in env.swarm.links] == [1, 2]
             hover = TensorDict({"agents": {"action": td["state", "pos"].clone()}}, [])
             for _ in range(5):
                 out = env.step(hover)["next"]
