@@ -16,7 +16,12 @@ import math
 import pytest
 import torch
 
-from cimorl.envs import ResourceAssignmentEnv
+from cimorl.envs import (
+    LeafSpec,
+    ResourceAssignmentConfig,
+    ResourceAssignmentEnv,
+    ResourceAssignmentScenario,
+)
 from cimorl.modules import (
     AttackDefendEncoder,
     FlatEncoder,
@@ -34,6 +39,7 @@ from cimorl.stability import (
     embedding_coupling,
     encoder_lipschitz,
     encoder_scores,
+    leaf_motion,
     measure_region,
     mlp_lipschitz,
     normalisation_lipschitz,
@@ -106,6 +112,12 @@ RESOURCE_SHAPES = {
     "teammates/rel_pos": (N_MATES, D),
     "teammates/mask": (N_MATES,),
 }
+#: the same leaves as the scenario declares them (a consumer's resources move only at deliveries)
+RESOURCE_LEAVES = ResourceAssignmentScenario(
+    ResourceAssignmentConfig(
+        n_agents=N_MATES + 1, n_consumers=K_CONSUMERS, n_resources=RESOURCES, dim=D
+    )
+).observation_leaves
 
 
 def _moving_jacobians(encoder, inputs, moving):
@@ -225,7 +237,8 @@ def test_observation_bound_matches_the_resource_observation():
         -1,
     )
     scale = torch.cat([dp, dv], -1).norm(dim=-1).amax(-1)  # max_j |δx_j|_2
-    ratio = observation_lipschitz(RESOURCE_SHAPES) / float((do.norm(dim=-1) / scale).amax())
+    assert {k: v.shape for k, v in RESOURCE_LEAVES.items()} == RESOURCE_SHAPES
+    ratio = observation_lipschitz(RESOURCE_LEAVES) / float((do.norm(dim=-1) / scale).amax())
     assert 1.0 <= ratio < 1.2  # measured 1.0004 (dv = 0, all teammates moving against agent 0)
 
 
@@ -234,8 +247,26 @@ def test_unknown_layers_and_leaves_are_named():
     encoder.deliver.g[1] = torch.nn.GELU()
     with pytest.raises(TypeError, match="GELU"):
         encoder_lipschitz(encoder, RESOURCE_SHAPES)
-    with pytest.raises(ValueError, match="'battery'"):
-        observation_lipschitz({**RESOURCE_SHAPES, "battery": (1,)})
+    with pytest.raises(ValueError, match=r"'battery'.*motion="):
+        observation_lipschitz({**RESOURCE_LEAVES, "battery": (1,)})
+    with pytest.raises(ValueError, match="'consumers/resources'"):
+        observation_lipschitz(RESOURCE_SHAPES)  # a bare shape: the name alone does not say
+    with pytest.raises(ValueError, match=r"LeafSpec\.motion"):
+        LeafSpec((1,), motion="sometimes")
+
+
+def test_a_leaf_declares_how_it_moves_and_the_bound_counts_it():
+    """A scenario's own leaf names need no edit of cimorl.stability: ``LeafSpec.motion`` says."""
+    base = {"velocity": (2,), "position": (2,)}
+    assert observation_lipschitz(base) == 1.0
+    beacons = {**base, "beacons/offset": LeafSpec((3, 2), motion="fixed")}
+    assert observation_lipschitz(beacons) == pytest.approx(math.sqrt(1 + 3))
+    crowd = {**base, "crowd/offset": LeafSpec((3, 2), motion="agents")}
+    assert observation_lipschitz(crowd) == pytest.approx(math.sqrt(1 + 4 * 3))
+    charge = {**base, "battery": LeafSpec((1,), motion="none")}
+    assert observation_lipschitz(charge) == 1.0
+    assert leaf_motion("teammates/rel_pos", (4, 2)) == "agents"
+    assert leaf_motion("teammates/rel_pos", LeafSpec((4, 2), motion="fixed")) == "fixed"
     with pytest.raises(ValueError, match="span_floor"):
         normalisation_lipschitz("minmax", 0.0)
 
