@@ -2,7 +2,9 @@
 
 Agents move by their action (a single integrator) in the box; objective k pays how much closer an
 agent got to beacon k this step. Its YAML is ``apps/conf/env/toy.yaml``; it joins the
-face-generic env suite (``envs/test_faces.py``) with one line.
+face-generic env suite (``envs/test_faces.py``) with one line. :class:`BeaconEncoder` shows that
+a scenario's own encoder lives in the same file: the scenario names it by import path
+(``Scenario.encoder``) and the modules layer finds it there.
 """
 
 from __future__ import annotations
@@ -11,8 +13,10 @@ from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
 
 from cimorl.envs import LeafSpec, Scenario, ScenarioEnv
+from cimorl.modules import FlatEncoder
 
 BEACONS = torch.tensor([[-0.5, 0.0], [0.5, 0.0]])
 
@@ -94,3 +98,34 @@ class BeaconEnv(ScenarioEnv):
 
     def __init__(self, num_envs=1, device="cpu", seed=None, max_steps=20, **options) -> None:
         super().__init__(BeaconScenario(max_steps=max_steps, **options), num_envs, device, seed)
+
+
+class BeaconEncoder(FlatEncoder):
+    """The toy's own encoder: the flat MLP over the beacon offsets alone (not the position).
+
+    It inherits :class:`~cimorl.modules.FlatEncoder`'s forward pass, raw scores and Lipschitz
+    bound (``cimorl.stability.encoder_lipschitz`` dispatches on the class), so nothing else needs
+    registering.
+    """
+
+    @classmethod
+    def for_env(
+        cls, env: EnvBase, group: str, *, features=32, hidden=(32, 32), normalisation="minmax"
+    ) -> BeaconEncoder:
+        """Sized from the env's reward spec; reads ``(group, "observation", "beacons", "rel_pos")``."""
+        k = env.full_reward_spec[group, "reward"].shape[-1]
+        return cls(
+            2 * 2,
+            k,
+            features,
+            hidden,
+            normalisation,
+            leaf_dims=[2],
+            observation_keys=[("beacons", "rel_pos")],
+        )
+
+
+class EncodedBeaconScenario(BeaconScenario):
+    """The beacons, with a policy encoder of their own (named by import path, as a YAML would)."""
+
+    encoder = "toy_scenario:BeaconEncoder"

@@ -84,7 +84,7 @@ def scenario_specs(
 class ScenarioEnv(EnvBase):
     """Batched TorchRL env over a scenario's pure functions.
 
-    Keys (DESIGN §3), for each group ``g`` of ``n`` agents and ``K`` objectives:
+    Keys (``docs/envs.md``, "Keys"), for each group ``g`` of ``n`` agents and ``K`` objectives:
     ``(g, "observation", ...)`` ``[num_envs, n, ...]``, ``(g, "adjacency")`` ``[num_envs, n, n]``
     bool, ``(g, "action")`` ``[num_envs, n, dim]`` ``float32`` in [-1, 1] (outside values are
     clipped; NaN, a wrong shape or another dtype, ``float64`` and integers included, raise a
