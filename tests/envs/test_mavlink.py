@@ -317,3 +317,20 @@ def test_the_step_loop_keeps_its_rate_without_drift():
     out = step(env, still)
     assert bool(out["overrun"]) and env.counters["overrun"] >= 1
     assert env.events[-1]["event"] == "overrun" and env.events[-1]["missed"] >= 2
+
+
+def test_the_recorder_counts_every_flagged_step_and_logs_each_onset_once():
+    """A vehicle stale for 3 steps is 3 counts and one event; a new onset is a new event."""
+    from cimorl.envs.mavlink_safety import EventRecorder, TickClock
+
+    recorder = EventRecorder(time.monotonic())
+    ages = torch.tensor([0.5, 0.0], dtype=torch.float64)
+    for mask in ([True, False], [True, False], [True, True]):
+        recorder.flag("stale", torch.tensor(mask), age=ages)
+    assert recorder.counters["stale"] == 4
+    assert [(e["event"], e["vehicle"]) for e in recorder.events] == [("stale", 0), ("stale", 1)]
+    assert recorder.events[0]["age"] == 0.5
+    clock = TickClock(0.01, recorder)
+    overruns = [clock.wait() for _ in range(3)]
+    assert overruns[0] is False  # a new grid starts one period ahead (later ticks may be late)
+    assert len(clock.periods) == 2 and all(p > 0 for p in clock.periods)

@@ -210,3 +210,20 @@ def test_the_console_script_runs_a_swarm_an_env_flies_and_it_stops_on_sigterm(tm
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out
     assert "2 vehicles" in out and "ports released" in out
+
+
+def test_importing_the_package_leaves_mavlink20_alone_and_opening_a_link_sets_it():
+    """``MAVLINK20`` is set where a link is opened (``mavlink_wire.connect``), never on import."""
+    script = (
+        "import os\n"
+        "import cimorl.envs, cimorl.envs.mavlink, cimorl.sim.mavlink_vehicle\n"
+        "assert 'MAVLINK20' not in os.environ, 'set at import'\n"
+        "from cimorl.sim.mavlink_wire import connect, mavutil\n"
+        f"link = connect('udpin:127.0.0.1:{free_base(1)}', source_system=255)\n"
+        "assert os.environ['MAVLINK20'] == '1'\n"
+        "assert mavutil().mavlink.WIRE_PROTOCOL_VERSION == '2.0'\n"
+        "link.close()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
