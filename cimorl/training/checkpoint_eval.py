@@ -26,6 +26,7 @@ from cimorl.training.checkpoint import load_checkpoint, load_policy
 from cimorl.training.envs import EnvFactory, make_env_factory
 from cimorl.training.evaluator import Evaluator
 from cimorl.training.report import objective_names, to_jsonable
+from cimorl.training.validation import validate_device, validate_ref_point
 
 __all__ = ["FILES", "evaluate_checkpoint"]
 
@@ -109,7 +110,8 @@ def evaluate_checkpoint(
         not be drawn).
 
     Raises:
-        ConfigError: a missing or foreign checkpoint, an unknown override.
+        ConfigError: a missing or foreign checkpoint, an unknown override, a device this machine
+            lacks, a reference point that is not ``1`` or ``K`` finite numbers.
 
     Examples:
         >>> result = evaluate_checkpoint("run/checkpoint.pt", "eval", eval_seed=3)  # doctest: +SKIP
@@ -126,6 +128,16 @@ def evaluate_checkpoint(
         cfg.experiment[key] = value
     x = cfg.experiment
     actions = x.get("eval_actions", "mean")  # checkpoints from before the option: the mean
+    try:
+        validate_device(x.device, "device")
+    except ConfigError as err:
+        if "device" in overrides:
+            raise
+        raise ConfigError(
+            f"{err} (the run's experiment.device: override it with device=)"
+        ) from None
+    bounds = ReturnBounds.from_dict(state["run"]["bounds"])  # [K] each: K before any build
+    ref_point = validate_ref_point(ref_point, len(bounds.low), where="ref_point")
     make_env = make_env_factory(cfg.env, x.device)
     algorithm = load_policy(state, make_env(1, x.eval_seed), device=x.device)
     if not 1 <= x.eval_weights <= algorithm.archive.weights.shape[0]:
@@ -133,7 +145,6 @@ def evaluate_checkpoint(
             f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
             "(the evaluation weights are the first points of w*)"
         )
-    bounds = ReturnBounds.from_dict(state["run"]["bounds"])
     evaluator = Evaluator(
         make_env,
         algorithm.archive.weights[: x.eval_weights].clone(),

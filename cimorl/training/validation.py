@@ -28,6 +28,7 @@ __all__ = [
     "check_output_dir",
     "check_resumable",
     "validate_device",
+    "validate_ref_point",
     "validate_train_config",
 ]
 
@@ -81,6 +82,35 @@ def validate_device(device: Any, where: str = "experiment.device") -> torch.devi
     return dev
 
 
+def validate_ref_point(
+    ref_point: Any, num_objectives: int | None = None, where: str = "experiment.ref_point"
+) -> list[float] | None:
+    """``ref_point`` as a list of finite floats (``None`` stays ``None``).
+
+    One entry (every objective) or ``num_objectives`` entries, when that is known: the
+    hypervolume's reference point in normalised units.
+    """
+    if ref_point is None:
+        return None
+    if OmegaConf.is_config(ref_point):
+        ref_point = OmegaConf.to_container(ref_point, resolve=True)
+    if isinstance(ref_point, (str, bytes)) or not hasattr(ref_point, "__iter__"):
+        raise ConfigError(
+            f"{where} must be a list of numbers (one per objective), got {ref_point!r}"
+        )
+    values = list(ref_point)
+    if not values or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
+    ):
+        raise ConfigError(f"{where} must be finite numbers, got {values}")
+    if num_objectives is not None and len(values) not in (1, num_objectives):
+        raise ConfigError(
+            f"{where} has {len(values)} entries, the env {num_objectives} objectives: give "
+            f"{num_objectives} numbers (or one for every objective)"
+        )
+    return [float(v) for v in values]
+
+
 def validate_train_config(cfg: DictConfig) -> Any:
     """Check every section of a ``cimorl-train`` config; return the algorithm's config dataclass.
 
@@ -115,10 +145,7 @@ def validate_train_config(cfg: DictConfig) -> Any:
         _checked("experiment.stop_after", check_range, x.stop_after, 1)
     _checked("experiment.collector", check_choice, x.collector, COLLECTORS)
     _checked("experiment.eval_actions", check_choice, x.eval_actions, EVAL_ACTIONS)
-    if x.ref_point is not None and not all(
-        isinstance(v, (int, float)) and math.isfinite(v) for v in x.ref_point
-    ):
-        raise ConfigError(f"experiment.ref_point must be finite numbers, got {list(x.ref_point)}")
+    validate_ref_point(x.ref_point)
     validate_device(x.device)
     logger = to_config(LoggerConfig, cfg.logger)
     _checked("logger.backend", check_choice, logger.backend, ("csv", "wandb"))

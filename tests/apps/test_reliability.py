@@ -167,6 +167,27 @@ def test_corrupt_or_foreign_checkpoints_are_one_paragraph(
         _fails(train_app, argv, monkeypatch, caplog, tmp_path)
 
 
+EVAL_CASES = {  # the run's env has 6 objectives
+    "ref_point of the wrong size": (
+        ["ref_point=[0.0,0.0]"],
+        r"ref_point has 2 entries, the env 6 objectives",
+    ),
+    "ref_point with NaN": (["ref_point=[nan,0,0,0,0,0]"], r"ref_point must be finite numbers"),
+    "no GPU": (["device=cuda"], r"device='cuda': no CUDA device on this machine; use cpu"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(EVAL_CASES))
+def test_bad_evaluation_input_is_one_paragraph_and_exit_2(case, run, tmp_path, monkeypatch, caplog):
+    if case == "no GPU" and torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    overrides, message = EVAL_CASES[case]
+    argv = [f"checkpoint={run / 'checkpoint.pt'}", f"out={tmp_path / 'eval'}", *overrides]
+    text = _fails(eval_app, argv, monkeypatch, caplog, tmp_path)
+    assert re.search(message, text), text
+    assert not (tmp_path / "eval" / "metrics.json").exists()
+
+
 def test_cimorl_eval_without_a_checkpoint_says_what_is_missing(tmp_path, monkeypatch, caplog):
     text = _fails(eval_app, [f"out={tmp_path / 'eval'}"], monkeypatch, caplog, tmp_path)
     assert "checkpoint is required" in text
