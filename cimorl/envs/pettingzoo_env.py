@@ -14,6 +14,7 @@ from torchrl.data import Unbounded
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from cimorl.envs._common import LeafSpec, Scenario
+from cimorl.envs.torchrl_env import check_env_seed, check_state_keys
 
 __all__ = ["MOPettingZooWrapper", "ScenarioParallelEnv"]
 
@@ -145,11 +146,13 @@ class ScenarioParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
+        where = f"{type(self).__name__}.reset"
         if seed is not None:
-            self._generator.manual_seed(seed)
+            self._generator.manual_seed(check_env_seed(seed, where))
         given = (options or {}).get("state")
         if given is not None:
-            self.scenario.validate_state(given, f"{type(self).__name__}.reset")
+            self.scenario.validate_state(given, where)
+            check_state_keys(given, self.scenario, where)
             if tuple(given.batch_size) != (1,):
                 raise ValueError(
                     f"reset: options['state'] has batch size {tuple(given.batch_size)}, expected (1,)"

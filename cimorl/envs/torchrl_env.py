@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import operator
+from typing import Any
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
@@ -9,7 +12,60 @@ from torchrl.envs import EnvBase
 
 from cimorl.envs._common import LeafSpec, Scenario
 
-__all__ = ["ScenarioEnv", "scenario_specs"]
+__all__ = ["ScenarioEnv", "check_env_count", "check_env_seed", "check_state_keys", "scenario_specs"]
+
+#: the seeds ``torch.Generator.manual_seed`` takes
+_MAX_SEED = 2**64 - 1
+
+
+def _integer(value: Any) -> int | None:
+    """``value`` as an ``int`` if it is an integer (numpy's included, ``bool`` not), else ``None``."""
+    if isinstance(value, bool):
+        return None
+    try:
+        return operator.index(value)
+    except TypeError:
+        return None
+
+
+def check_env_count(num_envs: Any, owner: str) -> int:
+    """``num_envs`` as an ``int`` >= 1, or a ``ValueError`` naming it and the value received."""
+    n = _integer(num_envs)
+    if n is None or n < 1:
+        raise ValueError(
+            f"{owner}: num_envs must be an integer >= 1 (the batch size), got {num_envs!r}"
+        )
+    return n
+
+
+def check_env_seed(seed: Any, owner: str) -> int | None:
+    """``seed`` as an ``int`` in ``[0, 2**64 - 1]`` (or ``None``), else a ``ValueError``."""
+    if seed is None:
+        return None
+    n = _integer(seed)
+    if n is None or not 0 <= n <= _MAX_SEED:
+        raise ValueError(
+            f"{owner}: seed must be None or an integer in [0, 2**64 - 1] (a torch generator "
+            f"seed), got {seed!r}"
+        )
+    return n
+
+
+def check_state_keys(state: Any, scenario: Scenario, where: str) -> None:
+    """Raise a ``ValueError`` naming the keys of a given ``state`` that the scenario has no use for.
+
+    A state is exactly :attr:`~cimorl.envs._common.Scenario.state_leaves`; an extra key (a typo of
+    a leaf, a state of another scenario) would otherwise be carried along and silently ignored.
+    """
+    if not isinstance(state, TensorDictBase):
+        return  # validate_state says what a state must be
+    known = {name.split("/")[0] for name in scenario.state_leaves}
+    unknown = sorted(set(state.keys()) - known)
+    if unknown:
+        raise ValueError(
+            f"{where}: state has unknown key(s) {unknown}; a {type(scenario).__name__} state "
+            f"holds exactly {sorted(known)}"
+        )
 
 
 def _leaf_spec(leaf: LeafSpec, shape: tuple[int, ...], device) -> Bounded | Unbounded | Binary:
@@ -96,15 +152,17 @@ class ScenarioEnv(EnvBase):
 
     ``reset`` accepts a TensorDict holding a ``"state"`` and continues from it exactly (planners
     branch this way) after :meth:`~cimorl.envs._common.Scenario.validate_state` (keys, shapes,
-    dtypes, finite values, bounds: a ``ValueError`` names the leaf and the rule); envs whose given
-    state has already ended (terminated or truncated) start a new episode instead, which is what
-    a collector's reset after ``done`` needs. With ``"_reset"``, only the flagged envs are touched.
+    dtypes, finite values, bounds, no unknown key: a ``ValueError`` names the leaf and the rule);
+    envs whose given state has already ended (terminated or truncated) start a new episode
+    instead, which is what a collector's reset after ``done`` needs. With ``"_reset"``, only the
+    flagged envs are touched.
 
     Args:
         scenario: the scenario core.
-        num_envs: number of parallel environments (the batch size).
+        num_envs: number of parallel environments (the batch size), an integer >= 1.
         device: where every tensor lives.
-        seed: optional seed of the env's own generator (:attr:`generator`).
+        seed: optional seed of the env's own generator (:attr:`generator`), in
+            ``[0, 2**64 - 1]``; another value raises a ``ValueError`` naming ``seed``.
         validate_actions: check action shapes, dtypes and NaN at every step (one host sync on
             GPU); with ``False`` nothing is checked.
     """
@@ -117,8 +175,9 @@ class ScenarioEnv(EnvBase):
         seed: int | None = None,
         validate_actions: bool = True,
     ) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        owner = type(self).__name__
+        num_envs = check_env_count(num_envs, owner)
+        seed = check_env_seed(seed, owner)
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.scenario = scenario
         self.num_envs = num_envs
@@ -146,6 +205,7 @@ class ScenarioEnv(EnvBase):
 
     # ------------------------------------------------------------------ core
     def _set_seed(self, seed: int | None) -> None:
+        seed = check_env_seed(seed, f"{type(self).__name__}.set_seed")
         self._generator.manual_seed(_fresh_seed() if seed is None else seed)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -153,6 +213,7 @@ class ScenarioEnv(EnvBase):
         given = tensordict.get("state", None) if tensordict is not None else None
         if given is not None:
             sc.validate_state(given, f"{type(self).__name__}.reset")
+            check_state_keys(given, sc, f"{type(self).__name__}.reset")
             if given.batch_size != self.batch_size:
                 raise ValueError(
                     f"reset: 'state' has batch size {tuple(given.batch_size)}, expected "

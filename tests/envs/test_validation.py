@@ -110,6 +110,17 @@ def test_bad_attack_defend_states_raise_in_both_faces(spoil, match):
         pz.reset(options={"state": spoil(attack_state())[:1].clone()})
 
 
+def test_an_unknown_key_in_a_given_state_is_refused_in_both_faces():
+    state = attack_state().set("alvie", torch.ones(2, 2, 2, dtype=torch.bool))
+    env = AttackDefendEnv(num_envs=2, seed=0, n_teams=2, n_agents=2)
+    match = r"state has unknown key\(s\) \['alvie'\]; .* holds exactly \['alive', 'home'"
+    with pytest.raises(ValueError, match=match):
+        env.reset(TensorDict({"state": state}, batch_size=[2]))
+    pz = AttackDefendParallelEnv(n_teams=2, n_agents=2)
+    with pytest.raises(ValueError, match=match):
+        pz.reset(options={"state": state[:1].clone()})
+
+
 def test_a_valid_given_state_is_accepted_unchanged():
     state = resource_state()
     env = ResourceAssignmentEnv(num_envs=2, seed=1, n_agents=2)
@@ -156,6 +167,33 @@ def test_bad_supply_entries_and_options_through_the_env():
     assert AttackDefendConfig(n_agents=np.int64(3)).n_agents == 3
     with pytest.raises(ValueError, match="finite kp, kd, dt and bound > 0"):
         PDDynamics(dt=math.nan)
+
+
+@pytest.mark.parametrize(
+    ("options", "name", "value"),
+    [
+        ({"num_envs": "8"}, "num_envs", "'8'"),
+        ({"num_envs": 2.5}, "num_envs", "2.5"),
+        ({"num_envs": 0}, "num_envs", "0"),
+        ({"num_envs": True}, "num_envs", "True"),
+        ({"seed": 2**70}, "seed", str(2**70)),
+        ({"seed": -1}, "seed", "-1"),
+        ({"seed": 1.5}, "seed", "1.5"),
+    ],
+)
+@pytest.mark.parametrize("cls", [ResourceAssignmentEnv, AttackDefendEnv])
+def test_bad_env_sizes_and_seeds_name_the_argument(cls, options, name, value):
+    with pytest.raises(ValueError, match=rf"{cls.__name__}: {name} must be .*, got {value}$"):
+        cls(n_agents=2, **options)
+
+
+def test_integer_sizes_and_seeds_of_any_integer_type_are_taken():
+    env = ResourceAssignmentEnv(num_envs=np.int64(2), seed=np.uint64(2**64 - 1), n_agents=2)
+    assert env.batch_size == (2,) and env.num_envs == 2 and type(env.num_envs) is int
+    with pytest.raises(ValueError, match=r"set_seed: seed must be .*, got 1180591620717411303424"):
+        env.set_seed(2**70)
+    with pytest.raises(ValueError, match=r"AttackDefendParallelEnv.reset: seed must be"):
+        AttackDefendParallelEnv(n_teams=2, n_agents=2).reset(seed=2**70)
 
 
 def test_the_size_estimate_admits_the_papers_sizes():
