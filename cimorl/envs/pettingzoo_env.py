@@ -15,6 +15,7 @@ from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from cimorl.envs._common import LeafSpec, Scenario
 from cimorl.envs.torchrl_env import check_env_seed, check_state_keys
+from cimorl.errors import ConfigError
 
 __all__ = ["MOPettingZooWrapper", "ScenarioParallelEnv"]
 
@@ -302,8 +303,10 @@ class MOPettingZooWrapper(PettingZooWrapper):
 
     * every reward received is checked against ``reward_space(agent).shape``: a reward of another
       shape (e.g. a scalar from a wrapper in front of a K-objective env, which TorchRL would
-      silently broadcast into all K entries) raises a ``ValueError`` naming the agent and both
-      shapes. Envs without ``reward_space`` may return a scalar or a ``(1,)`` reward.
+      silently broadcast into all K entries, or 6 objectives from an env whose ``reward_space``
+      says 3) raises a :class:`~cimorl.errors.ConfigError` (a ``ValueError``: the entry points
+      print it as one paragraph) naming the agent and both shapes. Envs without
+      ``reward_space`` may return a scalar or a ``(1,)`` reward.
     * ``done_on_any`` defaults to ``False`` when ``use_mask=True``: envs that remove agents (an
       agent destroyed in attacker-defender is terminated) end the TorchRL episode when every agent
       is done, as the env itself does, not when the first one is removed (TorchRL's default for
@@ -357,7 +360,11 @@ class MOPettingZooWrapper(PettingZooWrapper):
         return out
 
     def _check_rewards(self, rewards: dict[str, Any]) -> None:
-        """Raise a ``ValueError`` on a reward whose shape is not its agent's reward shape."""
+        """Raise on a reward whose shape is not its agent's reward shape.
+
+        A ``ConfigError`` (a ``ValueError``): the env given by the user breaks its own
+        ``reward_space``, so the entry points print the message as one paragraph, exit code 2.
+        """
         for agent, value in rewards.items():
             got = tuple(np.shape(value))
             want = self._reward_shapes.get(agent)
@@ -365,11 +372,12 @@ class MOPettingZooWrapper(PettingZooWrapper):
                 want = self._reward_shapes[agent] = self._declared_reward_shape(agent)
             if got == want or (want == () and got in ((), (1,))):
                 continue
-            where = f"reward_space({agent!r}).shape" if want else "a scalar or (1,)"
-            raise ValueError(
+            env = type(self._env).__name__
+            where = f"{env}.reward_space({agent!r}).shape" if want else "a scalar or (1,)"
+            raise ConfigError(
                 f"{type(self).__name__}: the reward of agent {agent!r} has shape {got}, expected "
-                f"{want or (1,)} ({where}); a wrapper in front of a multi-objective env must "
-                "keep its vector rewards"
+                f"{want or (1,)} ({where}): the env's rewards must match its reward_space, and a "
+                "wrapper in front of a multi-objective env must keep its vector rewards"
             )
 
     def _declared_reward_shape(self, agent: str) -> tuple[int, ...]:

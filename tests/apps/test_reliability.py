@@ -19,6 +19,8 @@ import time
 import zipfile
 from pathlib import Path
 
+import gymnasium
+import numpy as np
 import pytest
 import torch
 from _common import TINY, make_cfg
@@ -26,9 +28,20 @@ from omegaconf import OmegaConf
 
 from cimorl.apps import evaluate as eval_app
 from cimorl.apps import train as train_app
+from cimorl.testing import ChaseParallelEnv
 from cimorl.training import train
 
 QUIET = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+
+
+class SixRewardsForThree(ChaseParallelEnv):
+    """A PettingZoo env whose ``reward_space`` says 3 objectives while it returns 6."""
+
+    def __init__(self) -> None:
+        super().__init__(num_objectives=6)
+        box = gymnasium.spaces.Box(-np.inf, 0.0, (3,), np.float32)
+        self.reward_spaces = {a: box for a in self.possible_agents}
+        self.reward_space = self.reward_spaces.__getitem__
 
 
 def _snapshot(root: Path) -> dict[str, str]:
@@ -87,6 +100,10 @@ TRAIN_CASES = {
         "MB|GB|memory|size",
     ),
     "no GPU": (["experiment.device=cuda"], "CUDA"),
+    "rewards beyond the reward space": (  # this module is importable under pytest
+        ["env=pettingzoo", f"env.options.import_path={__name__}:SixRewardsForThree"],
+        r"reward of agent 'chaser_0' has shape \(6,\), expected \(3,\)",
+    ),
 }
 
 

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import warnings
+
+import gymnasium
 import numpy as np
 import pytest
 import torch
 from pettingzoo import ParallelEnv
 from tensordict import TensorDict
 
-from cimorl.envs import AttackDefendEnv, AttackDefendParallelEnv, MOPettingZooWrapper
+from cimorl.envs import (
+    AttackDefendEnv,
+    AttackDefendParallelEnv,
+    MOPettingZooWrapper,
+    make_pettingzoo_env,
+)
+from cimorl.errors import ConfigError
 from cimorl.testing import ChaseParallelEnv, seeded_actions
 
 # destructions happen along the way, the episode ends by termination within ~25 steps
@@ -52,6 +61,51 @@ def test_a_reward_of_the_wrong_shape_raises():
         ValueError, match=r"reward of agent 'chaser_0' has shape \(\), expected \(2,\)"
     ):
         env.step(td)
+
+
+class SixRewardsForThree(ChaseParallelEnv):
+    """An env whose ``reward_space`` says 3 objectives while it returns 6."""
+
+    def __init__(self) -> None:
+        super().__init__(num_objectives=6)
+        box = gymnasium.spaces.Box(-np.inf, 0.0, (3,), np.float32)
+        self.reward_spaces = {a: box for a in self.possible_agents}
+        self.reward_space = self.reward_spaces.__getitem__
+
+
+def test_rewards_that_break_the_reward_space_are_a_config_error():
+    env = MOPettingZooWrapper(SixRewardsForThree(), seed=0)
+    assert env.reward_spec["chaser", "reward"].shape == (3, 3)
+    td = env.reset()
+    td.update(seeded_actions(env, torch.Generator().manual_seed(0)))
+    match = (
+        r"reward of agent 'chaser_0' has shape \(6,\), expected \(3,\) "
+        r"\(SixRewardsForThree.reward_space\('chaser_0'\).shape\)"
+    )
+    with pytest.raises(ConfigError, match=match):  # one paragraph in the entry points
+        env.step(td)
+
+
+def _own_warnings(**kwargs) -> list[str]:
+    """The messages of make_pettingzoo_env's own warnings (not TorchRL's version notice)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        make_pettingzoo_env(**kwargs)
+    return [str(w.message) for w in caught if "env.max_steps=" in str(w.message)]
+
+
+def test_a_longer_max_steps_than_the_env_ends_at_warns_with_both_numbers():
+    (text,) = _own_warnings(max_steps=300, import_path="cimorl.envs:ResourceAssignmentParallelEnv")
+    assert text.startswith("env.max_steps=300, but cimorl.envs:ResourceAssignmentParallelEnv")
+    assert "after 250 steps (ResourceAssignmentParallelEnv.scenario.max_steps=250)" in text
+    (text,) = _own_warnings(max_steps=21, import_path="cimorl.testing:ChaseParallelEnv")
+    assert "(ChaseParallelEnv.max_steps=20): episodes will last at most 20 steps" in text
+    # a limit at or beyond ours is silent
+    assert not _own_warnings(max_steps=250, import_path="cimorl.envs:ResourceAssignmentParallelEnv")
+    assert not _own_warnings(max_steps=5, import_path="cimorl.testing:ChaseParallelEnv")
+    assert not _own_warnings(
+        max_steps=40, import_path="cimorl.testing:ChaseParallelEnv", kwargs={"max_steps": 40}
+    )
 
 
 def test_single_objective_envs_may_return_scalars():
