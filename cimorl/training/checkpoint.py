@@ -111,7 +111,8 @@ def load_policy(
         device: where the networks go.
 
     Raises:
-        ConfigError: not a checkpoint, or ``env`` does not fit the trained networks.
+        ConfigError: not a checkpoint, ``env`` does not fit the trained networks, or the
+            checkpoint's config names another algorithm than the one its networks belong to.
     """
     state = path if isinstance(path, dict) else load_checkpoint(path)
     config = OmegaConf.create(state["config"])
@@ -136,8 +137,73 @@ def load_policy(
     try:
         algorithm.load_state_dict(state["algorithm"], networks_only=True)
     except (KeyError, RuntimeError) as err:
+        _check_same_algorithm(algorithm, state, config)
         raise ConfigError(
             f"the checkpoint's networks do not fit this env ({type(err).__name__}: "
             f"{str(err).splitlines()[0]})"
         ) from None
+    _check_same_algorithm(algorithm, state, config)  # loading may skip what it has no place for
     return algorithm
+
+
+def _check_same_algorithm(algorithm: Algorithm, state: dict[str, Any], config: Any) -> None:
+    """Refuse a checkpoint whose saved state is not laid out as its config's algorithm's.
+
+    A config that says one algorithm over the networks of another (a config edited or copied
+    after training) would otherwise act under the config's name and drop, or lack, a network.
+    The layout is the nested keys of :meth:`~cimorl.algorithms.Algorithm.state_dict`; parts a
+    fresh algorithm has not filled yet (an optimiser's moments, an empty replay buffer) are
+    skipped.
+    """
+    extra, missing = _layout_difference(algorithm.state_dict(), state["algorithm"])
+    if not (extra or missing):
+        return
+    name = config.algo.get("algorithm")
+    label = config.algo.get("name", name)
+    parts = []
+    if extra:
+        parts.append(f"it holds {_listed(extra)}, which {name} has no place for")
+    if missing:
+        parts.append(f"{name} needs {_listed(missing)}, which it lacks")
+    raise ConfigError(
+        f"the checkpoint's config says algo.algorithm={name!r} (algo={label}), but its saved "
+        f"state is another algorithm's (or variant's): {'; '.join(parts)}; evaluate it with the "
+        "config it was trained with"
+    )
+
+
+def _listed(keys: list[str], shown: int = 3) -> str:
+    """The first ``shown`` keys, and how many more."""
+    text = ", ".join(keys[:shown])
+    return text + (f" (and {len(keys) - shown} more)" if len(keys) > shown else "")
+
+
+def _layout_difference(fresh: Any, saved: Any, prefix: str = "") -> tuple[list[str], list[str]]:
+    """Dotted keys only in ``saved`` and only in ``fresh`` (nested dicts and lists).
+
+    Whole sections (a network's state dict, a replay buffer) come before single tensors, then
+    the shallowest first: what is told first is the network dropped or lacking.
+    """
+    extra: list[tuple[str, Any]] = []
+    missing: list[tuple[str, Any]] = []
+
+    def walk(a: Any, b: Any, where: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict) and a:
+            for key in sorted(set(a) | set(b), key=str):
+                at = f"{where}.{key}" if where else str(key)
+                if key not in a:
+                    extra.append((at, b[key]))
+                elif key not in b:
+                    missing.append((at, a[key]))
+                else:
+                    walk(a[key], b[key], at)
+        elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+            for i, (x, y) in enumerate(zip(a, b, strict=True)):
+                walk(x, y, f"{where}.{i}")
+
+    def order(found: list[tuple[str, Any]]) -> list[str]:
+        ranked = sorted(found, key=lambda kv: (not isinstance(kv[1], dict), kv[0].count(".")))
+        return [key for key, _ in ranked]
+
+    walk(fresh, saved, prefix)
+    return order(extra), order(missing)

@@ -167,10 +167,23 @@ def _corrupt_files(run: Path, root: Path) -> dict[str, Path]:
     other["config"]["env"] = OmegaConf.to_container(make_cfg("env=attack_defend").env)
     torch.save(other, root / "other_scenario.pt")  # weights of another scenario
     files["other scenario"] = root / "other_scenario.pt"
+    other = torch.load(run / "checkpoint.pt", weights_only=False)
+    other["config"]["algo"] = OmegaConf.to_container(make_cfg("algo=momappo").algo)
+    torch.save(other, root / "other_algorithm.pt")  # CIMORL's networks under MOMAPPO's name
+    files["other algorithm"] = root / "other_algorithm.pt"
     return files
 
 
-@pytest.mark.parametrize("which", ["flipped", "foreign zip", "truncated", "other scenario"])
+FOREIGN = {
+    "flipped": "flipped.pt",
+    "foreign zip": "foreign.zip",
+    "truncated": "truncated.pt",
+    "other scenario": "another scenario|do not fit",
+    "other algorithm": "algo.algorithm='momappo'.*networks.agents.weights",
+}
+
+
+@pytest.mark.parametrize("which", sorted(FOREIGN))
 def test_corrupt_or_foreign_checkpoints_are_one_paragraph(
     which, run, tmp_path, monkeypatch, caplog
 ):
@@ -178,8 +191,8 @@ def test_corrupt_or_foreign_checkpoints_are_one_paragraph(
     text = _fails(
         eval_app, [f"checkpoint={path}", f"out={tmp_path / 'eval'}"], monkeypatch, caplog, tmp_path
     )
-    assert str(path.name) in text or "another scenario" in text or "do not fit" in text, text
-    if which != "other scenario":  # resuming from it is refused the same way
+    assert re.search(FOREIGN[which], text), text
+    if not which.startswith("other"):  # resuming from it is refused the same way
         argv = [*TINY, f"hydra.run.dir={tmp_path / 'r'}", f"experiment.resume={path}"]
         _fails(train_app, argv, monkeypatch, caplog, tmp_path)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from _common import make_cfg
+from omegaconf import OmegaConf
 
 from cimorl.envs import ResourceAssignmentEnv
 from cimorl.errors import ConfigError
@@ -50,6 +51,23 @@ def test_a_policy_for_other_objectives_is_refused(checkpoint):
     env = ResourceAssignmentEnv(num_envs=1, seed=0, n_agents=3, n_consumers=2)  # K = 4, not 6
     with pytest.raises(ConfigError, match="do not fit this env"):
         load_policy(checkpoint, env)
+
+
+def test_a_config_naming_another_algorithm_than_the_networks_is_refused(checkpoint):
+    """Neither acts under the config's name with a network dropped, or one left untrained."""
+    state = load_checkpoint(checkpoint)  # CIMORL: its networks include the weight predictor
+    assert state["config"]["algo"]["algorithm"] == "cimorl"
+    state["config"]["algo"] = OmegaConf.to_container(make_cfg("algo=momappo").algo)
+    with pytest.raises(
+        ConfigError,
+        match=r"config says algo.algorithm='momappo' \(algo=momappo\), but its saved state is "
+        r"another algorithm's .*: it holds networks.agents.weights, .* which momappo has no place",
+    ):
+        load_policy(state)
+    state = load_checkpoint(checkpoint)
+    del state["algorithm"]["networks"]["agents"]["weights"]  # as MOMAPPO's networks would be
+    with pytest.raises(ConfigError, match=r"cimorl needs networks.agents.weights, which it lacks"):
+        load_policy(state)
 
 
 def test_corrupt_truncated_and_foreign_files_are_one_clear_error(checkpoint, tmp_path):
