@@ -44,12 +44,15 @@ class ScenarioParallelEnv(ParallelEnv):
     booleans as 0/1. ``flatten=False`` gives the structured ``Dict`` form instead.
 
     Agents that drop out (destroyed in attacker-defender) are terminated and leave ``agents``
-    (PettingZoo's rule; ``parallel_api_test`` passes). ``keep_inactive=True`` keeps them in
-    ``agents`` instead, inactive: zero observation, zero reward, their termination flag set at
-    every step after destruction, their actions ignored (and not checked). Use it only for
-    third-party PettingZoo wrappers that index every possible agent at every step (e.g. MOMAland's
-    ``NormalizeReward``); it breaks PettingZoo's "terminated agents leave" rule, so leave it off
-    for TorchRL (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
+    (PettingZoo's rule; ``parallel_api_test`` passes). Wrappers that index every possible agent
+    at every step (MOMAland's ``NormalizeReward``, ``CentraliseAgent``,
+    ``RecordEpisodeStatistics``) fail on that; ``keep_inactive=True`` keeps destroyed agents in
+    play instead, until the episode ends: they stay in ``agents`` and in every returned dict, not
+    terminated, with a frozen observation (the last one they had in play: the scenario itself
+    zeroes a destroyed agent's observation), zero rewards, and their actions ignored (not even
+    checked). :attr:`active_agents` says who is still in play. The episode, the state and every
+    active agent's outputs are those of the default; ``parallel_api_test`` passes too. For TorchRL
+    keep the default (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
 
     ``reset(options={"state": td})`` continues from a given privileged state (batch ``[1]``),
     checked by :meth:`~cimorl.envs._common.Scenario.validate_state`. Observations are built by
@@ -60,7 +63,7 @@ class ScenarioParallelEnv(ParallelEnv):
         scenario: the scenario core.
         flatten: flat ``Box`` observations (``True``) or the structured ``Dict``.
         device: where the core computes.
-        keep_inactive: keep removed agents in ``agents`` (above).
+        keep_inactive: keep destroyed agents in play, frozen, with zero rewards (above).
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "cimorl_scenario_v0"}
@@ -119,6 +122,7 @@ class ScenarioParallelEnv(ParallelEnv):
         self.reward_spaces = {a: reward_space for a in self.possible_agents}
         self._state: TensorDict | None = None
         self._active: set[str] = set()
+        self._last_obs: dict[str, Any] = {}  # each agent's last observation in play
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Space:
@@ -139,6 +143,11 @@ class ScenarioParallelEnv(ParallelEnv):
     def core_state(self) -> TensorDict | None:
         """The privileged simulator state, batch ``[1]`` (what the TorchRL face calls ``"state"``)."""
         return self._state
+
+    @property
+    def active_agents(self) -> list[str]:
+        """The agents still in play (not destroyed), in ``possible_agents`` order."""
+        return [a for a in self.possible_agents if a in self._active]
 
     @property
     def generator(self) -> torch.Generator:
@@ -166,8 +175,7 @@ class ScenarioParallelEnv(ParallelEnv):
         self._active = set(self._alive_agents(view))
         self.agents = list(self.possible_agents) if self.keep_inactive else self._alive_agents(view)
         obs = self._observations(view)
-        if self.keep_inactive:
-            obs = {a: o if a in self._active else _zeros_like(o) for a, o in obs.items()}
+        self._last_obs = dict(obs)  # an agent out of play from the start keeps the scenario's
         return obs, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
@@ -200,10 +208,13 @@ class ScenarioParallelEnv(ParallelEnv):
         obs = self._observations(view)
         obs = {a: obs[a] for a in acting}
         rew = {a: rewards[self._agent_index[a][0]][self._agent_index[a][1]] for a in acting}
-        if self.keep_inactive:  # exact zeros for whoever is out of play
-            obs = {a: o if a in alive else _zeros_like(o) for a, o in obs.items()}
+        if self.keep_inactive:  # out of play: frozen observation (a copy), zero reward
+            self._last_obs.update({a: o for a, o in obs.items() if a in alive})
+            obs = {a: o if a in alive else _copied(self._last_obs[a]) for a, o in obs.items()}
             rew = {a: r if a in alive else np.zeros_like(r) for a, r in rew.items()}
-        terminations = {a: (ended and not truncated) or a not in alive for a in acting}
+            terminations = {a: ended and not truncated for a in acting}
+        else:
+            terminations = {a: (ended and not truncated) or a not in alive for a in acting}
         truncations = {a: truncated for a in acting}
         infos = {a: {} for a in acting}
         self._active = alive
@@ -256,11 +267,11 @@ class ScenarioParallelEnv(ParallelEnv):
         return out
 
 
-def _zeros_like(obs: Any) -> Any:
-    """A zero observation of the same structure (flat array or nested dict of arrays)."""
+def _copied(obs: Any) -> Any:
+    """A copy of an observation (flat array or nested dict of arrays): wrappers may write into it."""
     if isinstance(obs, dict):
-        return {k: _zeros_like(v) for k, v in obs.items()}
-    return np.zeros_like(obs)
+        return {k: _copied(v) for k, v in obs.items()}
+    return np.copy(obs)
 
 
 def _nested_dict_space(leaves: dict[str, LeafSpec]) -> spaces.Dict:

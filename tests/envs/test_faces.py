@@ -59,6 +59,7 @@ FACES = [
     pytest.param(lambda n, seed: AttackDefendEnv(num_envs=n, seed=seed, n_teams=2, n_agents=2, dim=3, max_steps=12), id="attack-defend-3d"),
     pytest.param(lambda n, seed: ResourceAssignmentParallelEnv(n_agents=3, max_steps=12), id="resource-pettingzoo"),
     pytest.param(lambda n, seed: AttackDefendParallelEnv(max_steps=12, **SMALL_AD), id="attack-defend-pettingzoo"),
+    pytest.param(lambda n, seed: AttackDefendParallelEnv(max_steps=12, keep_inactive=True, **SMALL_AD), id="attack-defend-pettingzoo-keep-inactive"),
     pytest.param(lambda n, seed: BeaconEnv(num_envs=n, seed=seed, max_steps=12), id="toy-beacons"),
     pytest.param(lambda n, seed: mavlink_face(seed), id="mavlink-resource"),
 ]

@@ -1,7 +1,11 @@
-"""MOPettingZooWrapper (reward-shape check, done_on_any default) and keep_inactive."""
+"""MOPettingZooWrapper (reward-shape check, done_on_any default), make_pettingzoo_env and
+keep_inactive (with MOMAland's wrappers where MOMAland is installed)."""
 
 from __future__ import annotations
 
+import importlib
+import sys
+import types
 import warnings
 
 import gymnasium
@@ -9,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from pettingzoo import ParallelEnv
+from pettingzoo.test import parallel_api_test
 from tensordict import TensorDict
 
 from cimorl.envs import (
@@ -148,34 +153,138 @@ def test_wrapped_pettingzoo_face_ends_with_the_torchrl_face(seed):
 
 
 # ---------------------------------------------------------------- keep_inactive
-def test_keep_inactive_serves_a_wrapper_that_indexes_every_agent():
-    env = AttackDefendParallelEnv(keep_inactive=True, **SMALL_AD)
-    plain = AttackDefendParallelEnv(**SMALL_AD)
+def _random_actions(env, rng) -> dict:
+    return {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents}
+
+
+@pytest.mark.parametrize("flatten", [True, False])
+def test_keep_inactive_keeps_destroyed_agents_in_play_frozen_with_zero_rewards(flatten):
+    env = AttackDefendParallelEnv(keep_inactive=True, flatten=flatten, **SMALL_AD)
+    plain = AttackDefendParallelEnv(flatten=flatten, **SMALL_AD)
     wrapper = IndexEveryAgent(env)
-    wrapper.reset(seed=1)
+    obs, _ = wrapper.reset(seed=1)
     plain.reset(seed=1)
     rng = np.random.default_rng(0)
-    dead: set[str] = set()
+    frozen: dict = {}  # destroyed agent -> the observation it had last in play
     steps = 0
     while env.agents:
         assert env.agents == env.possible_agents
-        actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents}
-        inactive = {a: np.full(2, np.nan, np.float32) for a in dead}  # ignored, not checked
+        last = {a: obs[a] for a in env.possible_agents}
+        actions = _random_actions(env, rng)
+        inactive = {a: np.full(2, np.nan, np.float32) for a in frozen}  # ignored, not checked
         obs, rew, term, trunc, _ = wrapper.step({**actions, **inactive})
-        plain.step({a: actions[a] for a in plain.agents})
+        p_obs, p_rew, p_term, _, _ = plain.step({a: actions[a] for a in plain.agents})
         assert (env.core_state == plain.core_state).all()  # the same episode as without it
-        for a in dead:
-            assert term[a] and not obs[a].any() and not rew[a].any()
-        dead |= {a for a in env.possible_agents if term[a] and not trunc[a]}
+        frozen.update({a: last[a] for a in env.possible_agents if a not in env.active_agents})
+        assert set(env.active_agents) | set(frozen) == set(env.possible_agents)
+        for a in env.possible_agents:
+            if a in frozen:  # in play for PettingZoo: not terminated before the episode ends
+                assert not any(_leaves(rew[a])) and term[a] == (not env.agents)
+                assert _equal(obs[a], frozen[a])
+            else:  # an agent in play gets what it gets without the option
+                assert _equal(obs[a], p_obs[a]) and np.array_equal(rew[a], p_rew[a])
+                assert term[a] == p_term[a]
         steps += 1
-    assert 0 < len(dead) and steps < SMALL_AD.get("max_steps", 250)
+    assert frozen and set(frozen) != set(env.possible_agents) and steps < 250
+    assert all(term.values()) or all(trunc.values())  # the episode's end, for every agent
     # without keep_inactive the same wrapper fails once an agent is removed
-    failing = IndexEveryAgent(AttackDefendParallelEnv(**SMALL_AD))
+    failing = IndexEveryAgent(AttackDefendParallelEnv(flatten=flatten, **SMALL_AD))
     failing.reset(seed=1)
     rng = np.random.default_rng(0)
     with pytest.raises(KeyError):
         for _ in range(steps):
-            failing.step({a: rng.uniform(-1, 1, 2).astype(np.float32) for a in failing.env.agents})
+            failing.step(_random_actions(failing.env, rng))
+
+
+def _leaves(obs) -> list:
+    if isinstance(obs, dict):
+        return [x for v in obs.values() for x in _leaves(v)]
+    return list(np.ravel(obs))
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    return np.array_equal(a, b)
+
+
+def test_a_frozen_observation_is_a_copy_that_wrappers_may_write_into():
+    env = AttackDefendParallelEnv(keep_inactive=True, **SMALL_AD)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    while env.agents and env.active_agents == env.possible_agents:
+        obs, *_ = env.step(_random_actions(env, rng))
+    (dead, *_) = sorted(set(env.possible_agents) - set(env.active_agents))
+    before = obs[dead].copy()
+    obs[dead][:] = 123.0  # e.g. an observation-normalising wrapper working in place
+    if env.agents:
+        obs, *_ = env.step(_random_actions(env, rng))
+        assert np.array_equal(obs[dead], before)
+
+
+@pytest.mark.parametrize("flatten", [True, False])
+def test_keep_inactive_passes_the_pettingzoo_api_test(flatten):
+    parallel_api_test(AttackDefendParallelEnv(keep_inactive=True, flatten=flatten, **SMALL_AD))
+
+
+def test_momaland_parallel_wrappers_run_on_keep_inactive():
+    """MOMAland's parallel wrappers over episodes with destroyed agents (skipped without it).
+
+    ``NormalizeReward`` and ``RecordEpisodeStatistics`` index every possible agent at every step,
+    ``CentraliseAgent`` concatenates every possible agent's observation: all three fail with a
+    KeyError on the default face once an agent is destroyed.
+    """
+    wrappers = pytest.importorskip("momaland.utils.parallel_wrappers")
+
+    def make(**kw):
+        return AttackDefendParallelEnv(keep_inactive=True, **SMALL_AD, **kw)
+
+    env = make()
+    for agent in env.possible_agents:
+        for idx in range(env.reward_space(agent).shape[0]):
+            env = wrappers.NormalizeReward(env, agent, idx)
+    env = wrappers.RecordEpisodeStatistics(env)
+    for seed in (1, 2):
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        episode = None
+        while env.agents:
+            *_, infos = env.step(_random_actions(env, rng))
+            episode = infos.get("episode", episode)
+        assert episode is not None and set(episode["l"]) == set(env.possible_agents)
+        assert env.unwrapped.active_agents != env.possible_agents  # someone was destroyed
+    central = wrappers.CentraliseAgent(make())
+    obs, _ = central.reset(seed=1)
+    assert obs.shape == central.observation_space.shape
+    rng = np.random.default_rng(1)
+    done, steps = False, 0
+    while not done:
+        obs, reward, terminated, truncated, _ = central.step(
+            rng.uniform(-1, 1, central.action_space.shape).astype(np.float32)
+        )
+        assert obs.shape == central.observation_space.shape and reward.shape == (3,)
+        done, steps = bool(terminated or truncated), steps + 1
+    assert steps > 1 and central.unwrapped.active_agents != central.possible_agents
+
+
+def test_momalands_own_parallel_wrapper_tests_run_on_keep_inactive(monkeypatch):
+    """MOMAland's own ``wrapper_test`` parallel suite and central-agent test (skipped without it).
+
+    Its AEC wrappers import ``gymnasium.wrappers.normalize``, gone in gymnasium 1.x, so the
+    module imports only with that half stubbed out; the parallel half runs unchanged.
+    """
+    pytest.importorskip("momaland.utils.parallel_wrappers")
+    try:
+        import momaland.utils.aec_wrappers  # noqa: F401
+    except ImportError:  # gymnasium >= 1.0: only the AEC half is missing
+        monkeypatch.setitem(sys.modules, "momaland.utils.aec_wrappers", types.ModuleType("aec"))
+        monkeypatch.delitem(sys.modules, "momaland.test.wrapper_test", raising=False)
+    suite = importlib.import_module("momaland.test.wrapper_test")
+    module = types.SimpleNamespace(
+        parallel_env=lambda: AttackDefendParallelEnv(keep_inactive=True, **SMALL_AD)
+    )
+    suite.parallel_test(module)  # NormalizeReward and LinearizeReward over whole episodes
+    suite.central_agent_test(module)
 
 
 def test_pettingzoo_face_branches_from_a_given_state():
