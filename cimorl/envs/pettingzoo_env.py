@@ -55,7 +55,7 @@ class ScenarioParallelEnv(ParallelEnv):
     keep the default (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
 
     ``reset(options={"state": td})`` continues from a given privileged state (batch ``[1]``),
-    checked by :meth:`~cimorl.envs._common.Scenario.validate_state`. Observations are built by
+    checked by :meth:`~cimorl.envs._common.Scenario.validate_state` (and for unknown keys). Observations are built by
     :meth:`~cimorl.envs._common.Scenario.observation_from_state`, as in the TorchRL face. Actions
     are numpy arrays cast to ``float32`` (gymnasium's ``Box`` convention).
 
@@ -209,7 +209,7 @@ class ScenarioParallelEnv(ParallelEnv):
         obs = {a: obs[a] for a in acting}
         rew = {a: rewards[self._agent_index[a][0]][self._agent_index[a][1]] for a in acting}
         if self.keep_inactive:  # out of play: frozen observation (a copy), zero reward
-            self._last_obs.update({a: o for a, o in obs.items() if a in alive})
+            self._last_obs.update({a: _copied(o) for a, o in obs.items() if a in alive})
             obs = {a: o if a in alive else _copied(self._last_obs[a]) for a, o in obs.items()}
             rew = {a: r if a in alive else np.zeros_like(r) for a, r in rew.items()}
             terminations = {a: ended and not truncated for a in acting}

@@ -217,9 +217,9 @@ def test_a_frozen_observation_is_a_copy_that_wrappers_may_write_into():
     (dead, *_) = sorted(set(env.possible_agents) - set(env.active_agents))
     before = obs[dead].copy()
     obs[dead][:] = 123.0  # e.g. an observation-normalising wrapper working in place
-    if env.agents:
-        obs, *_ = env.step(_random_actions(env, rng))
-        assert np.array_equal(obs[dead], before)
+    assert env.agents  # (seed 1: the episode goes on after the first destruction)
+    obs, *_ = env.step(_random_actions(env, rng))
+    assert np.array_equal(obs[dead], before) and before.any()
 
 
 @pytest.mark.parametrize("flatten", [True, False])
