@@ -14,6 +14,8 @@ from torchrl.data import Unbounded
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from cimorl.envs.scenario import LeafSpec, Scenario
+from cimorl.envs.torchrl_env import check_env_seed, check_state_keys
+from cimorl.errors import ConfigError
 
 __all__ = ["MOPettingZooWrapper", "ScenarioParallelEnv"]
 
@@ -42,23 +44,26 @@ class ScenarioParallelEnv(ParallelEnv):
     booleans as 0/1. ``flatten=False`` gives the structured ``Dict`` form instead.
 
     Agents that drop out (destroyed in attacker-defender) are terminated and leave ``agents``
-    (PettingZoo's rule; ``parallel_api_test`` passes). ``keep_inactive=True`` keeps them in
-    ``agents`` instead, inactive: zero observation, zero reward, their termination flag set at
-    every step after destruction, their actions ignored (and not checked). Use it only for
-    third-party PettingZoo wrappers that index every possible agent at every step (e.g. MOMAland's
-    ``NormalizeReward``); it breaks PettingZoo's "terminated agents leave" rule, so leave it off
-    for TorchRL (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
+    (PettingZoo's rule; ``parallel_api_test`` passes). Wrappers that index every possible agent
+    at every step (MOMAland's ``NormalizeReward``, ``CentraliseAgent``,
+    ``RecordEpisodeStatistics``) fail on that; ``keep_inactive=True`` keeps destroyed agents in
+    play instead, until the episode ends: they stay in ``agents`` and in every returned dict, not
+    terminated, with a frozen observation (the last one they had in play: the scenario itself
+    zeroes a destroyed agent's observation), zero rewards, and their actions ignored (not even
+    checked). :attr:`active_agents` says who is still in play. The episode, the state and every
+    active agent's outputs are those of the default; ``parallel_api_test`` passes too. For TorchRL
+    keep the default (``MOPettingZooWrapper(..., use_mask=True)`` masks removed agents).
 
     ``reset(options={"state": td})`` continues from a given privileged state (batch ``[1]``),
-    checked by :meth:`~cimorl.envs.scenario.Scenario.validate_state`. Observations are built by
-    :meth:`~cimorl.envs.scenario.Scenario.observation_from_state`, as in the TorchRL face. Actions
-    are numpy arrays cast to ``float32`` (gymnasium's ``Box`` convention).
+    checked by :meth:`~cimorl.envs.scenario.Scenario.validate_state` (and for unknown keys).
+    Observations are built by :meth:`~cimorl.envs.scenario.Scenario.observation_from_state`, as
+    in the TorchRL face. Actions are numpy arrays cast to ``float32`` (gymnasium's ``Box`` convention).
 
     Args:
         scenario: the scenario core.
         flatten: flat ``Box`` observations (``True``) or the structured ``Dict``.
         device: where the core computes.
-        keep_inactive: keep removed agents in ``agents`` (above).
+        keep_inactive: keep destroyed agents in play, frozen, with zero rewards (above).
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "cimorl_scenario_v0"}
@@ -117,6 +122,7 @@ class ScenarioParallelEnv(ParallelEnv):
         self.reward_spaces = {a: reward_space for a in self.possible_agents}
         self._state: TensorDict | None = None
         self._active: set[str] = set()
+        self._last_obs: dict[str, Any] = {}  # each agent's last observation in play
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Space:
@@ -139,17 +145,24 @@ class ScenarioParallelEnv(ParallelEnv):
         return self._state
 
     @property
+    def active_agents(self) -> list[str]:
+        """The agents still in play (not destroyed), in ``possible_agents`` order."""
+        return [a for a in self.possible_agents if a in self._active]
+
+    @property
     def generator(self) -> torch.Generator:
         """The env's own generator (``reset(seed=...)`` re-seeds it)."""
         return self._generator
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
+        where = f"{type(self).__name__}.reset"
         if seed is not None:
-            self._generator.manual_seed(seed)
+            self._generator.manual_seed(check_env_seed(seed, where))
         given = (options or {}).get("state")
         if given is not None:
-            self.scenario.validate_state(given, f"{type(self).__name__}.reset")
+            self.scenario.validate_state(given, where)
+            check_state_keys(given, self.scenario, where)
             if tuple(given.batch_size) != (1,):
                 raise ValueError(
                     f"reset: options['state'] has batch size {tuple(given.batch_size)}, expected (1,)"
@@ -162,8 +175,7 @@ class ScenarioParallelEnv(ParallelEnv):
         self._active = set(self._alive_agents(view))
         self.agents = list(self.possible_agents) if self.keep_inactive else self._alive_agents(view)
         obs = self._observations(view)
-        if self.keep_inactive:
-            obs = {a: o if a in self._active else _zeros_like(o) for a, o in obs.items()}
+        self._last_obs = dict(obs)  # an agent out of play from the start keeps the scenario's
         return obs, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
@@ -196,10 +208,13 @@ class ScenarioParallelEnv(ParallelEnv):
         obs = self._observations(view)
         obs = {a: obs[a] for a in acting}
         rew = {a: rewards[self._agent_index[a][0]][self._agent_index[a][1]] for a in acting}
-        if self.keep_inactive:  # exact zeros for whoever is out of play
-            obs = {a: o if a in alive else _zeros_like(o) for a, o in obs.items()}
+        if self.keep_inactive:  # out of play: frozen observation (a copy), zero reward
+            self._last_obs.update({a: _copied(o) for a, o in obs.items() if a in alive})
+            obs = {a: o if a in alive else _copied(self._last_obs[a]) for a, o in obs.items()}
             rew = {a: r if a in alive else np.zeros_like(r) for a, r in rew.items()}
-        terminations = {a: (ended and not truncated) or a not in alive for a in acting}
+            terminations = {a: ended and not truncated for a in acting}
+        else:
+            terminations = {a: (ended and not truncated) or a not in alive for a in acting}
         truncations = {a: truncated for a in acting}
         infos = {a: {} for a in acting}
         self._active = alive
@@ -252,11 +267,11 @@ class ScenarioParallelEnv(ParallelEnv):
         return out
 
 
-def _zeros_like(obs: Any) -> Any:
-    """A zero observation of the same structure (flat array or nested dict of arrays)."""
+def _copied(obs: Any) -> Any:
+    """A copy of an observation (flat array or nested dict of arrays): wrappers may write into it."""
     if isinstance(obs, dict):
-        return {k: _zeros_like(v) for k, v in obs.items()}
-    return np.zeros_like(obs)
+        return {k: _copied(v) for k, v in obs.items()}
+    return np.copy(obs)
 
 
 def _nested_dict_space(leaves: dict[str, LeafSpec]) -> spaces.Dict:
@@ -299,8 +314,10 @@ class MOPettingZooWrapper(PettingZooWrapper):
 
     * every reward received is checked against ``reward_space(agent).shape``: a reward of another
       shape (e.g. a scalar from a wrapper in front of a K-objective env, which TorchRL would
-      silently broadcast into all K entries) raises a ``ValueError`` naming the agent and both
-      shapes. Envs without ``reward_space`` may return a scalar or a ``(1,)`` reward.
+      silently broadcast into all K entries, or 6 objectives from an env whose ``reward_space``
+      says 3) raises a :class:`~cimorl.errors.ConfigError` (a ``ValueError``: the entry points
+      print it as one paragraph) naming the agent and both shapes. Envs without
+      ``reward_space`` may return a scalar or a ``(1,)`` reward.
     * ``done_on_any`` defaults to ``False`` when ``use_mask=True``: envs that remove agents (an
       agent destroyed in attacker-defender is terminated) end the TorchRL episode when every agent
       is done, as the env itself does, not when the first one is removed (TorchRL's default for
@@ -354,7 +371,11 @@ class MOPettingZooWrapper(PettingZooWrapper):
         return out
 
     def _check_rewards(self, rewards: dict[str, Any]) -> None:
-        """Raise a ``ValueError`` on a reward whose shape is not its agent's reward shape."""
+        """Raise on a reward whose shape is not its agent's reward shape.
+
+        A ``ConfigError`` (a ``ValueError``): the env given by the user breaks its own
+        ``reward_space``, so the entry points print the message as one paragraph, exit code 2.
+        """
         for agent, value in rewards.items():
             got = tuple(np.shape(value))
             want = self._reward_shapes.get(agent)
@@ -362,11 +383,12 @@ class MOPettingZooWrapper(PettingZooWrapper):
                 want = self._reward_shapes[agent] = self._declared_reward_shape(agent)
             if got == want or (want == () and got in ((), (1,))):
                 continue
-            where = f"reward_space({agent!r}).shape" if want else "a scalar or (1,)"
-            raise ValueError(
+            env = type(self._env).__name__
+            where = f"{env}.reward_space({agent!r}).shape" if want else "a scalar or (1,)"
+            raise ConfigError(
                 f"{type(self).__name__}: the reward of agent {agent!r} has shape {got}, expected "
-                f"{want or (1,)} ({where}); a wrapper in front of a multi-objective env must "
-                "keep its vector rewards"
+                f"{want or (1,)} ({where}): the env's rewards must match its reward_space, and a "
+                "wrapper in front of a multi-objective env must keep its vector rewards"
             )
 
     def _declared_reward_shape(self, agent: str) -> tuple[int, ...]:

@@ -19,6 +19,8 @@ import time
 import zipfile
 from pathlib import Path
 
+import gymnasium
+import numpy as np
 import pytest
 import torch
 from _common import TINY, make_cfg
@@ -26,9 +28,20 @@ from omegaconf import OmegaConf
 
 from cimorl.apps import evaluate as eval_app
 from cimorl.apps import train as train_app
+from cimorl.testing import ChaseParallelEnv
 from cimorl.training import train
 
 QUIET = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+
+
+class SixRewardsForThree(ChaseParallelEnv):
+    """A PettingZoo env whose ``reward_space`` says 3 objectives while it returns 6."""
+
+    def __init__(self) -> None:
+        super().__init__(num_objectives=6)
+        box = gymnasium.spaces.Box(-np.inf, 0.0, (3,), np.float32)
+        self.reward_spaces = {a: box for a in self.possible_agents}
+        self.reward_space = self.reward_spaces.__getitem__
 
 
 def _snapshot(root: Path) -> dict[str, str]:
@@ -87,6 +100,10 @@ TRAIN_CASES = {
         "MB|GB|memory|size",
     ),
     "no GPU": (["experiment.device=cuda"], "CUDA"),
+    "rewards beyond the reward space": (  # this module is importable under pytest
+        ["env=pettingzoo", f"env.options.import_path={__name__}:SixRewardsForThree"],
+        r"reward of agent 'chaser_0' has shape \(6,\), expected \(3,\)",
+    ),
 }
 
 
@@ -150,10 +167,23 @@ def _corrupt_files(run: Path, root: Path) -> dict[str, Path]:
     other["config"]["env"] = OmegaConf.to_container(make_cfg("env=attack_defend").env)
     torch.save(other, root / "other_scenario.pt")  # weights of another scenario
     files["other scenario"] = root / "other_scenario.pt"
+    other = torch.load(run / "checkpoint.pt", weights_only=False)
+    other["config"]["algo"] = OmegaConf.to_container(make_cfg("algo=momappo").algo)
+    torch.save(other, root / "other_algorithm.pt")  # CIMORL's networks under MOMAPPO's name
+    files["other algorithm"] = root / "other_algorithm.pt"
     return files
 
 
-@pytest.mark.parametrize("which", ["flipped", "foreign zip", "truncated", "other scenario"])
+FOREIGN = {
+    "flipped": "flipped.pt",
+    "foreign zip": "foreign.zip",
+    "truncated": "truncated.pt",
+    "other scenario": "another scenario|do not fit",
+    "other algorithm": "algo.algorithm='momappo'.*networks.agents.weights",
+}
+
+
+@pytest.mark.parametrize("which", sorted(FOREIGN))
 def test_corrupt_or_foreign_checkpoints_are_one_paragraph(
     which, run, tmp_path, monkeypatch, caplog
 ):
@@ -161,10 +191,31 @@ def test_corrupt_or_foreign_checkpoints_are_one_paragraph(
     text = _fails(
         eval_app, [f"checkpoint={path}", f"out={tmp_path / 'eval'}"], monkeypatch, caplog, tmp_path
     )
-    assert str(path.name) in text or "another scenario" in text or "do not fit" in text, text
-    if which != "other scenario":  # resuming from it is refused the same way
+    assert re.search(FOREIGN[which], text), text
+    if not which.startswith("other"):  # resuming from it is refused the same way
         argv = [*TINY, f"hydra.run.dir={tmp_path / 'r'}", f"experiment.resume={path}"]
         _fails(train_app, argv, monkeypatch, caplog, tmp_path)
+
+
+EVAL_CASES = {  # the run's env has 6 objectives
+    "ref_point of the wrong size": (
+        ["ref_point=[0.0,0.0]"],
+        r"ref_point has 2 entries, the env 6 objectives",
+    ),
+    "ref_point with NaN": (["ref_point=[nan,0,0,0,0,0]"], r"ref_point must be finite numbers"),
+    "no GPU": (["device=cuda"], r"device='cuda': no CUDA device on this machine; use cpu"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(EVAL_CASES))
+def test_bad_evaluation_input_is_one_paragraph_and_exit_2(case, run, tmp_path, monkeypatch, caplog):
+    if case == "no GPU" and torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    overrides, message = EVAL_CASES[case]
+    argv = [f"checkpoint={run / 'checkpoint.pt'}", f"out={tmp_path / 'eval'}", *overrides]
+    text = _fails(eval_app, argv, monkeypatch, caplog, tmp_path)
+    assert re.search(message, text), text
+    assert not (tmp_path / "eval" / "metrics.json").exists()
 
 
 def test_cimorl_eval_without_a_checkpoint_says_what_is_missing(tmp_path, monkeypatch, caplog):
