@@ -455,7 +455,10 @@ class AttackDefendParallelEnv(ScenarioParallelEnv):
     """The multi-team attackers-defenders scenario as a PettingZoo ``ParallelEnv`` (MOMAland rewards).
 
     Agents are ``team_{s}_{i}``; rewards are vectors of K + 1 = T entries (attack objectives in the
-    cyclic opponent order, then defence). Destroyed agents are terminated and leave ``agents``.
+    cyclic opponent order, then defence). Destroyed agents are terminated and leave ``agents``
+    (PettingZoo's rule); with ``keep_inactive=True`` they stay in ``agents`` until the episode ends,
+    with frozen observations and zero rewards, which MOMAland's wrappers need
+    (:class:`~cimorl.envs.pettingzoo_env.ScenarioParallelEnv`).
 
     Flat observation of one agent (``flatten=True``), T teams of n agents:
     ``[velocity (dim), position (dim), safe_areas/rel_pos (T*dim), teammates/rel_pos ((n-1)*dim),
