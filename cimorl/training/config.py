@@ -43,11 +43,17 @@ class EnvConfig:
 
 @dataclass
 class LoggerConfig:
-    """TorchRL logger backend."""
+    """TorchRL logger backend and how a wandb run is filed (the CSV logger ignores the rest)."""
 
     backend: str = MISSING  # csv | wandb
     project: str = MISSING
-    mode: str = MISSING  # wandb: offline | online (online only when logged in)
+    mode: str = MISSING  # wandb: offline | online (online only when logged in) | disabled
+    entity: str | None = MISSING  # wandb team or user; null: your default entity
+    group: str | None = MISSING  # null: a multirun's sweep directory, else no group
+    tags: list[str] = MISSING
+    name: str | None = MISSING  # null: a multirun job's overrides, else <algo>_<env>_seed<s>
+    notes: str | None = MISSING
+    checkpoint_artifact: bool = MISSING  # upload checkpoint.pt as a wandb artifact at the end
 
 
 @dataclass
@@ -73,6 +79,7 @@ class ExperimentConfig:
     collector_workers: int = MISSING
     progress: bool = MISSING
     stop_after: int | None = None  # stop after this many iterations (tests of resume)
+    objective: str = MISSING  # the final metric the app returns (what a sweep maximises)
 
 
 @dataclass

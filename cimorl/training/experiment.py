@@ -41,10 +41,19 @@ from cimorl.training.hooks import (
     StopOnSignal,
     log_evaluation,
 )
-from cimorl.training.logging import close_logger, log_images, make_logger
+from cimorl.training.logging import (
+    close_logger,
+    log_artifact,
+    log_images,
+    log_summary,
+    make_logger,
+    wants_media,
+)
 from cimorl.training.report import (
     SUMMARY_METRICS,
+    conditioned_utility,
     objective_names,
+    plot_progress,
     plot_run,
     write_csv,
     write_metrics,
@@ -161,14 +170,23 @@ class Experiment:
         exp_name = f"{cfg.algo.name}_{e.name}_seed{cfg.seed}"
         if self.resume_state is not None:  # the restored series is replayed, not appended to
             shutil.rmtree(self.out / "logs" / exp_name / "scalars", ignore_errors=True)
+        lg = cfg.logger
         self.logger = make_logger(
-            cfg.logger.backend,
+            lg.backend,
             exp_name,
             self.out,
-            project=cfg.logger.project,
-            mode=cfg.logger.mode,
+            project=lg.project,
+            mode=lg.mode,
             config=OmegaConf.to_container(cfg, resolve=True),
+            entity=lg.entity,
+            group=lg.group,
+            tags=list(lg.tags),
+            name=lg.name,
+            notes=lg.notes,
         )
+        #: reference levels drawn as constant series beside the evaluation returns (raw units);
+        #: a scripted policy's level joins them as another entry once a scenario provides one
+        self.levels = {"random": self.evaluator.bounds.low.tolist()}
         if self.resume_state is not None:
             self._restore(self.resume_state)
 
@@ -187,11 +205,14 @@ class Experiment:
         self.algorithm.load_state_dict(state["algorithm"])
         self.state = LoopState.from_state_dict(state["run"])
         # the logger continues the restored series: every row and evaluation so far, once
-        replay = LogTraining(self.logger)
-        for row in self.state.history:
-            replay.log_row(row, int(row["frames"]))
-        for evaluation in self.state.evaluations:
-            self._evaluated(evaluation)
+        replay = LogTraining(self.logger, self.names)
+        rows = {int(row["frames"]): row for row in self.state.history}
+        evaluations = {int(e["frames"]): e for e in self.state.evaluations}
+        for frames in sorted(rows.keys() | evaluations.keys()):  # one row per step, in order
+            if frames in rows:
+                replay.log_row(rows[frames], frames)
+            if frames in evaluations:
+                self._evaluated(evaluations[frames], plots=False)
 
     def generators(self) -> dict[str, torch.Generator]:
         """The env's and the algorithm's own generators (saved for an exact resume)."""
@@ -222,8 +243,34 @@ class Experiment:
             self.algorithm, iteration=self.state.iteration, frames=self.state.frames
         )
 
-    def _evaluated(self, evaluation: dict[str, Any]) -> None:
-        log_evaluation(self.logger, evaluation, self.names)
+    def _rollout_metrics(self, evaluation: dict[str, Any]) -> dict[str, Any]:
+        """The metrics of an evaluation's rollouts, the conditioned policy's EU included."""
+        metrics = self.evaluator.metrics(np.asarray(evaluation["returns"]))
+        metrics["expected_utility_conditioned"] = self._conditioned(evaluation)
+        return metrics
+
+    def _conditioned(self, evaluation: dict[str, Any]) -> float:
+        return conditioned_utility(
+            evaluation["normalised_returns"],
+            self.evaluator.weights.cpu().numpy(),
+            self.evaluator.rho,
+        )
+
+    def _evaluated(self, evaluation: dict[str, Any], *, plots: bool = True) -> None:
+        """Complete an evaluation's metrics and log them (and, on wandb, the figures so far)."""
+        evaluation["metrics"].setdefault(
+            "expected_utility_conditioned", self._conditioned(evaluation)
+        )
+        log_evaluation(self.logger, evaluation, self.names, self.levels)
+        if plots and wants_media(self.logger):
+            files = plot_progress(self.out, self.state, self.names, self.evaluator, self._title)
+            log_images(
+                self.logger, {f"plots/{k}": p for k, p in files.items()}, evaluation["frames"]
+            )
+
+    @property
+    def _title(self) -> str:
+        return f"{self.cfg.algo.name} on {self.cfg.env.name}"
 
     def collector(self, total_frames: int):
         """The configured collector of the algorithm's policy for ``total_frames`` frames."""
@@ -280,7 +327,7 @@ class Experiment:
         stop = StopAfter(x.stop_after, self.save_checkpoint)
         interrupt = StopOnSignal()
         for op in (
-            LogTraining(self.logger),
+            LogTraining(self.logger, self.names),
             EvaluateEvery(
                 self.evaluator, self.algorithm, x.eval_every, self.total_iterations, self._evaluated
             ),
@@ -329,8 +376,7 @@ class Experiment:
             progress(state)
             progress.close()
         first, last = state.evaluations[0], state.evaluations[-1]
-        initial = self.evaluator.metrics(np.asarray(first["returns"]))
-        final = self.evaluator.metrics(np.asarray(last["returns"]))
+        initial, final = self._rollout_metrics(first), self._rollout_metrics(last)
         cfg = self.cfg
         summary = {
             "algo": cfg.algo.name,
@@ -351,11 +397,19 @@ class Experiment:
             self.out, summary=summary, initial=initial, final=final, state=state, config=config
         )
         write_csv(self.out / "metrics.csv", state.history)
-        files = plot_run(
-            self.out, state, self.names, self.evaluator, f"{cfg.algo.name} on {cfg.env.name}"
-        )
+        files = plot_run(self.out, state, self.names, self.evaluator, self._title)
         log_images(self.logger, {f"plots/{k}": p for k, p in files.items()}, state.frames)
-        self.save_checkpoint()
+        log_summary(
+            self.logger,
+            {
+                "frames": state.frames,
+                **{f"initial/{k}": initial[k] for k in SUMMARY_METRICS},
+                **{f"final/{k}": final[k] for k in SUMMARY_METRICS},
+            },
+        )
+        path = self.save_checkpoint()
+        if cfg.logger.checkpoint_artifact:
+            log_artifact(self.logger, path, f"checkpoint-{cfg.algo.name}-{cfg.env.name}-{cfg.seed}")
         close_logger(self.logger)
         log.info(
             "done: %d frames; expected utility %.4g -> %.4g, hypervolume %.4g -> %.4g",

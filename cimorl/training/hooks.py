@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import logging
+import re
 import signal
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+import numpy as np
 from torchrl.record.loggers import Logger
 
 from cimorl.algorithms import Algorithm
@@ -24,7 +26,9 @@ __all__ = [
     "ProgressBar",
     "StopAfter",
     "StopOnSignal",
+    "evaluation_scalars",
     "log_evaluation",
+    "training_scalars",
 ]
 
 log = logging.getLogger("cimorl.training")
@@ -33,35 +37,82 @@ log = logging.getLogger("cimorl.training")
 EVAL_SCALARS = (
     "hypervolume",
     "expected_utility",
+    "expected_utility_conditioned",
     "sparsity",
     "spacing",
     "diversity",
     "cardinality",
 )
+#: a training row's per-objective return, ``return_obj<i>`` (:func:`training_returns`)
+_RETURN = re.compile(r"return_obj(\d+)")
 
 
-def log_evaluation(logger: Logger, evaluation: dict[str, Any], names: list[str]) -> None:
-    """An evaluation's metrics as ``eval/<name>`` scalars and its front as a table (wandb)."""
+def evaluation_scalars(
+    evaluation: dict[str, Any],
+    names: Sequence[str],
+    levels: Mapping[str, Sequence[float]] | None = None,
+) -> dict[str, float]:
+    """An evaluation's scalars under ``eval/``, the per-objective ones named by objective.
+
+    * ``eval/<metric>``: :data:`EVAL_SCALARS` of the rollout front;
+    * ``eval/normalised/<objective>`` and ``eval/return/<objective>``: the mean over the
+      evaluation weights of the normalised and the raw return;
+    * ``eval/<level>/<objective>``: each reference level of ``levels`` (raw returns, e.g.
+      ``{"random": bounds.low}``), logged at every evaluation so that it draws a constant line
+      beside ``eval/return/<objective>``.
+    """
     metrics = evaluation["metrics"]
-    for name in EVAL_SCALARS:
-        if name in metrics:
-            logger.log_scalar(f"eval/{name}", float(metrics[name]), step=evaluation["frames"])
-    log_table(logger, "eval/front", names, metrics.get("front", []), evaluation["frames"])
+    out = {f"eval/{m}": float(metrics[m]) for m in EVAL_SCALARS if m in metrics}
+    normalised = np.asarray(evaluation["normalised_returns"], dtype=np.float64).mean(0)
+    raw = np.asarray(evaluation["returns"], dtype=np.float64).mean(0)
+    for i, name in enumerate(names):
+        out[f"eval/normalised/{name}"] = float(normalised[i])
+        out[f"eval/return/{name}"] = float(raw[i])
+        for level, values in (levels or {}).items():
+            out[f"eval/{level}/{name}"] = float(values[i])
+    return out
+
+
+def log_evaluation(
+    logger: Logger,
+    evaluation: dict[str, Any],
+    names: Sequence[str],
+    levels: Mapping[str, Sequence[float]] | None = None,
+) -> None:
+    """An evaluation's scalars (:func:`evaluation_scalars`) and its front as a table (wandb)."""
+    frames = evaluation["frames"]
+    logger.log_metrics(evaluation_scalars(evaluation, names, levels), step=frames)
+    log_table(logger, "eval/front", list(names), evaluation["metrics"].get("front", []), frames)
+
+
+def training_scalars(row: dict[str, float], names: Sequence[str]) -> dict[str, float]:
+    """A row of diagnostics as ``train/<key>``, its returns as ``train/return/<objective>``.
+
+    ``frames`` is left out: it is every metric's x-axis.
+    """
+    out = {}
+    for key, value in row.items():
+        if key == "frames":
+            continue
+        match = _RETURN.fullmatch(key)
+        if match is not None and int(match[1]) < len(names):
+            key = f"return/{names[int(match[1])]}"
+        out[f"train/{key}"] = float(value)
+    return out
 
 
 class LogTraining:
-    """Logs the last row of diagnostics under ``train/`` at every iteration."""
+    """Logs the last row of diagnostics under ``train/`` at every iteration (one call per row)."""
 
-    def __init__(self, logger: Logger) -> None:
-        self.logger = logger
+    def __init__(self, logger: Logger, names: Sequence[str]) -> None:
+        self.logger, self.names = logger, list(names)
 
     def __call__(self, state: LoopState) -> None:
         self.log_row(state.history[-1], state.frames)
 
     def log_row(self, row: dict[str, float], frames: int) -> None:
-        """One row of diagnostics as ``train/<name>`` scalars at ``frames``."""
-        for name, value in row.items():
-            self.logger.log_scalar(f"train/{name}", value, step=frames)
+        """One row of diagnostics (:func:`training_scalars`) at ``frames``."""
+        self.logger.log_metrics(training_scalars(row, self.names), step=frames)
 
 
 class EvaluateEvery:

@@ -11,13 +11,49 @@ import numpy as np
 import torch
 
 from cimorl._utils import scenario_of
-from cimorl.metrics import front_from_returns
+from cimorl.metrics import expected_utility, front_from_returns
 from cimorl.training.trainer import LoopState
 
-__all__ = ["objective_names", "plot_run", "to_jsonable", "write_csv", "write_metrics"]
+__all__ = [
+    "SUMMARY_METRICS",
+    "conditioned_utility",
+    "objective_names",
+    "plot_progress",
+    "plot_run",
+    "to_jsonable",
+    "write_csv",
+    "write_metrics",
+]
 
-#: the headline metrics of the summary
-SUMMARY_METRICS = ("hypervolume", "expected_utility")
+#: the headline metrics of the summary (each one can be a sweep's ``experiment.objective``)
+SUMMARY_METRICS = ("hypervolume", "expected_utility", "expected_utility_conditioned")
+
+
+def conditioned_utility(normalised_returns: Any, weights: Any, rho: float) -> float:
+    """The expected utility of the conditioned policy: ``mean_w U(w, J_w)``.
+
+    ``J_w`` is the normalised return the policy reaches *when given* ``w`` (row ``w`` of
+    ``normalised_returns [W, K]``, the evaluation at ``weights [W, K]``), scored with the utility
+    of the front's ``expected_utility`` (augmented Tchebycheff with ``rho``, from 0, the random
+    policy). The front's EU lets each weight pick the best return of any weight; this one asks
+    whether the policy follows the weight it is given, so it is never larger.
+    """
+    returns = np.asarray(normalised_returns, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    if returns.ndim != 2 or returns.shape != w.shape:
+        raise ValueError(
+            f"conditioned_utility needs returns and weights of one shape [W, K], got returns "
+            f"{returns.shape} and weights {w.shape}"
+        )
+    zero = np.zeros(returns.shape[1])
+    return float(
+        np.mean(
+            [
+                expected_utility(j[None], wi[None], rho=rho, reference=zero)
+                for j, wi in zip(returns, w, strict=True)
+            ]
+        )
+    )
 
 
 def objective_names(env: Any, k: int) -> list[str]:
@@ -75,18 +111,16 @@ def write_metrics(
     return path
 
 
-def plot_run(
+def plot_progress(
     out: Path, state: LoopState, names: list[str], evaluator: Any, title: str
 ) -> dict[str, Path]:
-    """The run's figures, every front on the normalised scale (0 random policy, 1 best).
+    """The figures of the evaluations so far (drawn again at every evaluation).
 
-    * ``front.png``: the rollout fronts (undiscounted) of the first and the last evaluation;
-    * ``critic_front.png``: the paper's critic front (discounted values over ``w*``, k-means)
-      beside the last rollouts' discounted returns: one unit, one axis;
-    * ``objectives.png``: per objective, the normalised return against the frames;
-    * ``learning_curves.png``: losses and training returns per iteration.
+    * ``front.png``: the rollout fronts (undiscounted, normalised) of the first and the last
+      evaluation;
+    * ``objectives.png``: per objective, the normalised return against the frames.
     """
-    from cimorl.plots import plot_front, plot_learning_curves, plot_objective_curves
+    from cimorl.plots import plot_front, plot_objective_curves
 
     bounds = evaluator.bounds
     first, last = state.evaluations[0], state.evaluations[-1]
@@ -94,11 +128,36 @@ def plot_run(
         "initial (rollouts)": bounds.normalise(front_from_returns(np.asarray(first["returns"]))),
         "final (rollouts)": bounds.normalise(front_from_returns(np.asarray(last["returns"]))),
     }
-    files = {
-        "front": plot_front(
-            fronts, out / "front.png", objective_names=names, title=f"{title}: normalised returns"
-        )
-    }
+    front = plot_front(
+        fronts, out / "front.png", objective_names=names, title=f"{title}: normalised returns"
+    )
+    objectives = plot_objective_curves(
+        [e["frames"] for e in state.evaluations],
+        np.asarray([e["normalised_returns"] for e in state.evaluations]),
+        evaluator.weights.cpu().numpy(),
+        out / "objectives.png",
+        names,
+        title=title,
+    )
+    return {"front": front, "objectives": objectives}
+
+
+def plot_run(
+    out: Path, state: LoopState, names: list[str], evaluator: Any, title: str
+) -> dict[str, Path]:
+    """The run's figures, every front on the normalised scale (0 random policy, 1 best).
+
+    :func:`plot_progress`'s ``front.png`` and ``objectives.png``, and
+
+    * ``critic_front.png``: the paper's critic front (discounted values over ``w*``, k-means)
+      beside the last rollouts' discounted returns: one unit, one axis;
+    * ``learning_curves.png``: losses and training returns per iteration.
+    """
+    from cimorl.plots import plot_front, plot_learning_curves
+
+    bounds = evaluator.bounds
+    last = state.evaluations[-1]
+    files = plot_progress(out, state, names, evaluator, title)
     if "critic_front" in last:
         discounted = {
             "final rollouts, discounted": bounds.normalise(
@@ -114,14 +173,6 @@ def plot_run(
             objective_names=names,
             title=f"{title}: discounted (γ={bounds.gamma}), normalised",
         )
-    files["objectives"] = plot_objective_curves(
-        [e["frames"] for e in state.evaluations],
-        np.asarray([e["normalised_returns"] for e in state.evaluations]),
-        evaluator.weights.cpu().numpy(),
-        out / "objectives.png",
-        names,
-        title=title,
-    )
     if state.history:
         steps = [r["frames"] for r in state.history]
         keys = [k for k in state.history[0] if k.startswith(("loss_", "return_obj"))]

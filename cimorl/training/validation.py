@@ -22,6 +22,8 @@ from cimorl.algorithms.config import ModelConfig, check_choice, check_range
 from cimorl.errors import ConfigError
 from cimorl.training.collectors import COLLECTORS
 from cimorl.training.config import EnvConfig, ExperimentConfig, LoggerConfig
+from cimorl.training.logging import WANDB_MODES
+from cimorl.training.report import SUMMARY_METRICS
 
 __all__ = [
     "RESUME_FIELDS",
@@ -122,7 +124,8 @@ def validate_train_config(cfg: DictConfig) -> Any:
     validate_device(x.device)
     logger = to_config(LoggerConfig, cfg.logger)
     _checked("logger.backend", check_choice, logger.backend, ("csv", "wandb"))
-    _checked("logger.mode", check_choice, logger.mode, ("offline", "online"))
+    _checked("logger.mode", check_choice, logger.mode, WANDB_MODES)
+    _checked("experiment.objective", check_choice, x.objective, SUMMARY_METRICS)
     to_config(ModelConfig, cfg.model)
     return to_config(get_algorithm(cfg.algo.algorithm).config_cls, cfg.algo)
 

@@ -17,3 +17,6 @@ device: cpu
 collector: sync
 collector_workers: 1
 progress: true
+# the final metric cimorl-train returns, what a sweep (hydra/sweeper=optuna) maximises:
+# expected_utility_conditioned | expected_utility | hypervolume (docs/training.md)
+objective: expected_utility_conditioned

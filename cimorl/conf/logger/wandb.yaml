@@ -1,7 +1,6 @@
-# wandb runs offline unless you are logged in (then set mode=online).
+# wandb runs offline unless you are logged in (then set logger.mode=online); the other keys
+# (project, entity, group, tags, name, notes, checkpoint_artifact) are in csv.yaml.
 defaults:
-  - /_schema/logger@_here_
+  - csv
   - _self_
 backend: wandb
-project: cimorl
-mode: offline
