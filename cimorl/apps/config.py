@@ -56,7 +56,9 @@ def help_groups() -> str:
     conf = resources.files("cimorl.conf")
     lines = []
     for group in sorted(
-        p.name for p in conf.iterdir() if p.is_dir() and not p.name.startswith("_")
+        p.name
+        for p in conf.iterdir()
+        if p.is_dir() and not p.name.startswith("_") and p.name != "hydra"  # Hydra's own groups
     ):
         options = sorted(
             f.name.removesuffix(".yaml")

@@ -6,6 +6,7 @@ defaults:
   - model: default
   - logger: csv
   - experiment: default
+  - override hydra/job_logging: cimorl  # the log file opens at the first record
   - _self_
 
 seed: 0
@@ -29,6 +30,8 @@ hydra:
       Examples: cimorl-train algo=momappo env=attack_defend seed=3
                 cimorl-train +preset=throughput experiment.total_frames=300000
                 cimorl-train experiment.resume=outputs/.../checkpoint.pt
+                cimorl-train --multirun seed=0,1,2 logger=wandb logger.tags=[baseline]
+                cimorl-train --multirun +sweep=optuna hydra.sweeper.n_trials=20
     footer: |-
       Every key of a group is checked against its schema: an unknown key or a value of the wrong
       type stops before anything runs. Hydra's own options: cimorl-train --hydra-help

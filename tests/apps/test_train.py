@@ -179,14 +179,15 @@ def test_presets_change_what_they_say_and_nothing_else():
     assert fast == base
 
 
-def _cli(*args: str, cwd: Path) -> str:
+def _cli(*args: str, cwd: Path, code: int = 0) -> str:
+    """``cimorl-train`` as a subprocess with TINY's sizes; its exit ``code``; stdout and stderr."""
     import subprocess
     import sys
 
     cmd = [sys.executable, "-m", "cimorl.apps.train", *args, *TINY]
     done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return done.stdout
+    assert done.returncode == code, done.stderr[-3000:] + done.stdout[-3000:]
+    return done.stdout + done.stderr
 
 
 def test_multirun_over_two_seeds_writes_two_job_directories(tmp_path):
@@ -207,6 +208,55 @@ def test_submitit_local_launcher_runs(tmp_path):
         cwd=tmp_path,
     )
     assert (tmp_path / "sub" / "0_cimorl_seed0" / "metrics.json").exists()
+
+
+@pytest.mark.integration
+def test_a_two_trial_optuna_sweep_maximises_the_conditioned_utility(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
+    sweep = tmp_path / "optuna"
+    out = _cli(
+        "--multirun",
+        "+sweep=optuna",
+        "hydra.sweeper.n_trials=2",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+    )
+    values = {}
+    for job in ("0_cimorl_seed0", "1_cimorl_seed0"):
+        data = json.loads((sweep / job / "metrics.json").read_text())
+        values[job] = data["summary"]["final"]["expected_utility_conditioned"]
+        assert data["config"]["logger"]["group"] == str(sweep)  # the sweep's wandb group
+        assert "algo.lr=" in data["config"]["logger"]["name"]  # the trial's overrides
+    results = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
+    assert results["best_value"] == pytest.approx(max(values.values()))
+    assert set(results["best_params"]) == {"algo.lr", "algo.entropy_coeff", "algo.clip_epsilon"}
+    assert out.count("conditioned EU:") == 2
+
+
+@pytest.mark.integration
+def test_a_refused_job_of_a_multirun_is_named_and_the_others_run(tmp_path):
+    sweep = tmp_path / "sweep"
+    out = _cli("--multirun", "seed=-1,0", f"hydra.sweep.dir={sweep}", cwd=tmp_path, code=2)
+    assert "seed must be an integer" in out
+    last = out.strip().splitlines()[-1]
+    assert "1 job(s) of the multirun did not run" in last and "#0 (" in last and "seed=-1)" in last
+    assert (sweep / "1_cimorl_seed0" / "metrics.json").exists()
+    assert not (sweep / "0_cimorl_seed-1").exists()  # a refused job leaves no directory
+
+
+@pytest.mark.integration
+def test_a_refused_run_leaves_no_directory_and_no_log_line_behind(tmp_path):
+    fresh = tmp_path / "fresh"
+    _cli(f"hydra.run.dir={fresh}", "seed=-1", cwd=tmp_path, code=2)
+    assert not fresh.exists()
+    held = tmp_path / "held"  # a finished run's directory: its train.log stays as it was
+    held.mkdir()
+    (held / "metrics.json").write_text("{}")
+    (held / "train.log").write_text("the finished run's log\n")
+    out = _cli(f"hydra.run.dir={held}", cwd=tmp_path, code=2)
+    assert "already holds a run" in out
+    assert (held / "train.log").read_text() == "the finished run's log\n"
+    assert sorted(p.name for p in held.iterdir()) == ["metrics.json", "train.log"]
 
 
 @pytest.mark.parametrize("collector", ["multi", "distributed"])
