@@ -62,6 +62,7 @@ from tensordict import TensorDict, TensorDictBase
 from cimorl.envs._common import motion, scenario_from
 from cimorl.envs._geometry import pairwise_distance
 from cimorl.envs.configs import AttackDefendConfig
+from cimorl.envs.heuristics import AttackDefendHeuristic
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
 from cimorl.envs.scenario import LeafSpec, Scenario, check_single
 from cimorl.envs.torchrl_env import ScenarioEnv
@@ -152,6 +153,13 @@ class AttackDefendScenario(Scenario):
             }
             for t, center in enumerate(state["home"].unbind(0))
         ]
+
+    def scripted_policy(self) -> AttackDefendHeuristic:
+        """:class:`~cimorl.envs.heuristics.AttackDefendHeuristic` for every team (half rush)."""
+        c = self.config
+        return AttackDefendHeuristic(
+            self.group_names, rush=0.5, avoid_radius=3.0 * c.collision_radius
+        )
 
     # ------------------------------------------------------------------ specs
     @property

@@ -26,6 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 from cimorl.envs._common import motion, scenario_from
 from cimorl.envs._geometry import PairDifference, PairSum
 from cimorl.envs.configs import ResourceAssignmentConfig
+from cimorl.envs.heuristics import ResourceHeuristic
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
 from cimorl.envs.scenario import LeafSpec, Scenario, check_single
 from cimorl.envs.torchrl_env import ScenarioEnv
@@ -122,6 +123,14 @@ class ResourceAssignmentScenario(Scenario):
             }
             for k, center in enumerate(state["consumer_pos"].unbind(0))
         ]
+
+    def scripted_policy(self) -> ResourceHeuristic:
+        """:class:`~cimorl.envs.heuristics.ResourceHeuristic` sized by this scenario's radii."""
+        c = self.config
+        return ResourceHeuristic(
+            avoid_radius=3.0 * c.collision_radius,  # where the collision shaping starts
+            keep_range=0.9 * min(c.comm_range, c.sensing_radius),
+        )
 
     # ------------------------------------------------------------------ specs
     @property

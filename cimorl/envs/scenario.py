@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 __all__ = ["LEAF_MOTIONS", "LeafSpec", "Scenario", "check_action", "check_single", "check_state"]
 
@@ -294,6 +295,15 @@ class Scenario(abc.ABC):
         """Per-objective (low, high) bounds of one step's reward, for ``reward_space``."""
         inf = float("inf")
         return [-inf] * self.num_objectives, [inf] * self.num_objectives
+
+    def scripted_policy(self) -> TensorDictModuleBase | None:
+        """The scenario's scripted reference controller (``None``: it has none).
+
+        A decentralised module that writes every group's ``(group, "action")`` from the agents'
+        own observations: the second reference, above the random policy, that every run and
+        evaluation is measured against (``bounds.json``'s ``scripted``).
+        """
+        return None
 
     def return_upper_bound(self, state: TensorDictBase, max_steps: int) -> torch.Tensor | None:
         """An analytic upper bound ``[*B, K]`` of the team-mean episode return from ``state``.

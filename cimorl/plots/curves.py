@@ -111,14 +111,16 @@ def plot_objective_curves(
     objective_names: Sequence[str] | None = None,
     *,
     title: str | None = None,
+    scripted: ArrayLike | None = None,
     return_figure: bool = False,
 ) -> Path | tuple[Path, Figure]:
     """Per objective, the normalised evaluation return against the training frames.
 
     One panel per objective: the mean over the evaluation weights (solid) and the return at the
     weight that favours that objective most (dashed), with 0 (the random policy) and 1 (the
-    scenario's best) marked. A method that learns a front raises each dashed line above its
-    start; one that ignores its weight draws the two lines on top of each other.
+    scenario's upper bound) marked, and the scripted controller's level where given. A method
+    that learns a front raises each dashed line above its start (and above the script's level);
+    one that ignores its weight draws the two lines on top of each other.
 
     Args:
         frames: ``[E]`` frames of each evaluation.
@@ -127,6 +129,7 @@ def plot_objective_curves(
         path: output PNG file.
         objective_names: ``K`` panel titles.
         title: optional figure title.
+        scripted: ``[K]`` the scripted controller's normalised return, drawn as a level.
         return_figure: also return the matplotlib figure (to inspect it).
 
     Returns:
@@ -151,6 +154,9 @@ def plot_objective_curves(
         )
     k = y.shape[-1]
     names = _names(objective_names, k, "objective_names", "objective")
+    level = None if scripted is None else to_numpy("scripted", scripted)
+    if level is not None and level.shape != (k,):
+        raise ValueError(f"scripted must be [K={k}], got shape {level.shape}")
     nrows, ncols = _grid(k)
     fig, axes = _figure(nrows, ncols, (3.6 * ncols, 2.8 * nrows))
     for ax in axes.flat[k:]:
@@ -161,11 +167,13 @@ def plot_objective_curves(
         ax.axhline(1.0, color="grey", linewidth=0.8, linestyle=":")
         ax.plot(x, y[:, :, i].mean(1), color="C0", label="mean over weights")
         ax.plot(x, y[:, favoured[i], i], color="C1", linestyle="--", label="weight favouring it")
+        if level is not None:
+            ax.axhline(level[i], color="C2", linewidth=1.2, linestyle="-.", label="scripted")
         ax.set_title(names[i])
         ax.set_xlabel("frames")
         _compact_x(ax)
         ax.grid(alpha=0.3)
-    axes.flat[0].set_ylabel("normalised return (0 random, 1 best)")
+    axes.flat[0].set_ylabel("normalised (0 random, 1 bound)")
     axes.flat[0].legend(fontsize="small")
     if title is not None:
         fig.suptitle(_wrap(title, 3.6 * ncols))

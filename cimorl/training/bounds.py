@@ -13,8 +13,11 @@ returns normalised per objective between
   reward bound times the episode length, else ``low + 1`` (then the unit is one raw unit;
   where the random policy already reaches ``high``, ``low = high - 1`` instead),
 
-so 0 means "as good as acting at random" and 1 "the best the scenario allows". Both are computed
-once per run, from fixed seeds, written beside the run (``bounds.json``) and into the metrics.
+so 0 means "as good as acting at random" and 1 the upper bound (which no policy reaches: it
+counts every deliverable unit as delivered after a straight flight). Both are computed once per
+run, from fixed seeds, written beside the run (``bounds.json``) and into the metrics. Beside them,
+the scenario's scripted controller (:meth:`Scenario.scripted_policy`) is rolled out from the same
+starts: ``scripted`` is the level a learned policy must beat (normalised, ``scripted_normalised``).
 The same bounds in discounted units (``sum_t gamma^t r_t``, the critic's) normalise the critic's
 front; its ``high`` is the undiscounted bound, still an upper bound.
 """
@@ -32,7 +35,7 @@ from cimorl._utils import scenario_of
 from cimorl.training.envs import EnvFactory
 from cimorl.training.rollouts import UniformRandomPolicy, evaluate_fixed_weights, same_start
 
-__all__ = ["ReturnBounds", "compute_bounds"]
+__all__ = ["ReturnBounds", "compute_bounds", "scripted_policy"]
 
 #: the span given to an objective whose bounds coincide (nothing to learn there)
 _MIN_SPAN = 1e-6
@@ -51,6 +54,9 @@ class ReturnBounds:
         sources: where each ``high`` comes from: ``"analytic"``, ``"reward bound"`` or
             ``"low + 1"``; ``", reached at random: low = high - 1"`` is appended where the random
             policy already reaches the best (then ``low`` is one raw unit below it).
+        scripted: ``[K]`` the scripted controller's return from the same starts (``None``: the
+            scenario has no scripted controller).
+        scripted_discounted: ``[K]`` its discounted return.
     """
 
     low: np.ndarray
@@ -59,6 +65,8 @@ class ReturnBounds:
     high_discounted: np.ndarray
     gamma: float
     sources: list[str] = field(default_factory=list)
+    scripted: np.ndarray | None = None
+    scripted_discounted: np.ndarray | None = None
 
     def normalise(self, returns: Any, *, discounted: bool = False) -> np.ndarray:
         """``(returns - low) / (high - low)`` per objective, ``[..., K]`` float64."""
@@ -73,8 +81,12 @@ class ReturnBounds:
             return self.low_discounted, self.high_discounted
         return self.low, self.high
 
+    def scripted_normalised(self) -> np.ndarray | None:
+        """The scripted controller's return in normalised units, ``[K]`` (``None``: none)."""
+        return None if self.scripted is None else self.normalise(self.scripted)
+
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "low": self.low.tolist(),
             "high": self.high.tolist(),
             "low_discounted": self.low_discounted.tolist(),
@@ -82,7 +94,13 @@ class ReturnBounds:
             "gamma": self.gamma,
             "sources": list(self.sources),
             "reference_policy": "uniform random actions in the action box",
+            "high_is": "an upper bound (no policy reaches it)",
         }
+        if self.scripted is not None:
+            out["scripted"] = self.scripted.tolist()
+            out["scripted_discounted"] = self.scripted_discounted.tolist()
+            out["scripted_normalised"] = self.scripted_normalised().tolist()
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReturnBounds:
@@ -90,7 +108,16 @@ class ReturnBounds:
             k: np.asarray(data[k], dtype=np.float64)
             for k in ("low", "high", "low_discounted", "high_discounted")
         }
-        return cls(**arrays, gamma=float(data["gamma"]), sources=list(data.get("sources", [])))
+        scripted = {
+            k: np.asarray(data[k], dtype=np.float64) if k in data else None
+            for k in ("scripted", "scripted_discounted")
+        }
+        return cls(
+            **arrays,
+            gamma=float(data["gamma"]),
+            sources=list(data.get("sources", [])),
+            **scripted,
+        )
 
 
 def _upper(env: EnvBase, max_steps: int, episodes: int) -> tuple[np.ndarray | None, str]:
@@ -116,6 +143,7 @@ def compute_bounds(
     gamma: float,
     copies: int = 1,
     policy_seed: int = 0,
+    scripted: bool = True,
 ) -> ReturnBounds:
     """The bounds of a scenario from its evaluation starts (``seed``, ``episodes``).
 
@@ -128,6 +156,8 @@ def compute_bounds(
         copies: episodes of the random policy per initial state (the evaluation's number of
             weights: the same ``copies * episodes`` envs, hence the very same starts).
         policy_seed: seed of the random policy's generator.
+        scripted: also roll out the scenario's scripted controller from the same starts (the
+            ``scripted`` level; skipped for scenarios without one).
     """
     n = copies * episodes
     probe = make_env(n, seed)
@@ -145,11 +175,29 @@ def compute_bounds(
     )
     low = rollout["returns"].double().mean(0).cpu().numpy()
     low_d = rollout["returns_discounted"].double().mean(0).cpu().numpy()
+    script = scripted_policy(probe) if scripted else None
+    scripted_returns: dict[str, np.ndarray | None] = {"scripted": None, "scripted_discounted": None}
+    if script is not None:  # the weights are ignored: one copy per start is enough
+        run = evaluate_fixed_weights(
+            lambda m: make_env(m, seed),
+            script,
+            torch.full((copies, k), 1.0 / k),
+            max_steps,
+            seed,
+            episodes=episodes,
+            gamma=gamma,
+        )
+        scripted_returns = {
+            "scripted": run["returns"].double().mean(0).cpu().numpy(),
+            "scripted_discounted": run["returns_discounted"].double().mean(0).cpu().numpy(),
+        }
     probe.set_seed(seed)
     high, source = _upper(probe, max_steps, episodes)
     sources = [source] * k
     if high is None:
-        return ReturnBounds(low, low + 1.0, low_d, low_d + 1.0, gamma, ["low + 1"] * k)
+        return ReturnBounds(
+            low, low + 1.0, low_d, low_d + 1.0, gamma, ["low + 1"] * k, **scripted_returns
+        )
     # a best the random policy already reaches (connectivity random agents never break): reaching
     # it scores 1, one raw unit below it 0, so that the objective neither zeroes the hypervolume
     # (reference point 0) nor hides a policy that does worse than random there
@@ -161,4 +209,11 @@ def compute_bounds(
         for f, s in zip(flat, sources, strict=True)
     ]
     high_d = np.maximum(high, low_d + _MIN_SPAN)
-    return ReturnBounds(low, high, low_d, high_d, gamma, sources)
+    return ReturnBounds(low, high, low_d, high_d, gamma, sources, **scripted_returns)
+
+
+def scripted_policy(env: EnvBase) -> Any | None:
+    """The scripted controller of ``env``'s scenario (:meth:`Scenario.scripted_policy`), or None."""
+    scenario = scenario_of(env)
+    make = getattr(scenario, "scripted_policy", None)
+    return None if make is None else make()

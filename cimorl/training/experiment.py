@@ -55,6 +55,7 @@ from cimorl.training.report import (
     objective_names,
     plot_progress,
     plot_run,
+    scripted_comparison,
     write_csv,
     write_metrics,
 )
@@ -184,9 +185,12 @@ class Experiment:
             name=lg.name,
             notes=lg.notes,
         )
-        #: reference levels drawn as constant series beside the evaluation returns (raw units);
-        #: a scripted policy's level joins them as another entry once a scenario provides one
-        self.levels = {"random": self.evaluator.bounds.low.tolist()}
+        #: reference levels drawn as constant series beside the evaluation returns (raw units):
+        #: the random policy, and the scenario's scripted controller where it has one
+        bounds = self.evaluator.bounds
+        self.levels = {"random": bounds.low.tolist()}
+        if bounds.scripted is not None:
+            self.levels["scripted"] = bounds.scripted.tolist()
         if self.resume_state is not None:
             self._restore(self.resume_state)
 
@@ -392,6 +396,9 @@ class Experiment:
             "objectives": list(self.names),
             "weights": self.evaluator.weights.tolist(),  # [W, K]: the evaluation weights
         }
+        scripted = self._versus_scripted(last, final)
+        if scripted is not None:
+            summary["vs_scripted"] = scripted
         config = OmegaConf.to_container(cfg, resolve=True)
         write_metrics(
             self.out, summary=summary, initial=initial, final=final, state=state, config=config
@@ -419,7 +426,35 @@ class Experiment:
             summary["initial"]["hypervolume"],
             summary["final"]["hypervolume"],
         )
+        if scripted is not None:
+            log.info(
+                "vs scripted: %d of %d objectives above at the weight favouring each; expected "
+                "utility of the conditioned policy %.4g vs %.4g; hypervolume %.4g vs %.4g",
+                scripted["objectives_above"],
+                len(scripted["scripted_normalised"]),
+                scripted["expected_utility_conditioned"],
+                scripted["scripted_expected_utility"],
+                scripted["hypervolume"],
+                scripted["scripted_hypervolume"],
+            )
         return summary
+
+    def _versus_scripted(
+        self, evaluation: dict[str, Any], metrics: dict[str, Any]
+    ) -> dict[str, Any] | None:
+        """The final evaluation against the scripted controller (``None``: the scenario has none)."""
+        bounds = self.evaluator.bounds
+        if bounds.scripted is None:
+            return None
+        out = scripted_comparison(
+            evaluation["normalised_returns"],
+            self.evaluator.weights.cpu().numpy(),
+            bounds.scripted_normalised(),
+            self.evaluator.rho,
+            metrics,
+        )
+        out["scripted_hypervolume"] = self.evaluator.metrics(bounds.scripted[None])["hypervolume"]
+        return out
 
 
 def train(cfg: DictConfig, out_dir: Path | str = ".") -> dict[str, Any]:

@@ -20,6 +20,7 @@ __all__ = [
     "objective_names",
     "plot_progress",
     "plot_run",
+    "scripted_comparison",
     "to_jsonable",
     "write_csv",
     "write_metrics",
@@ -54,6 +55,32 @@ def conditioned_utility(normalised_returns: Any, weights: Any, rho: float) -> fl
             ]
         )
     )
+
+
+def scripted_comparison(
+    normalised_returns: Any, weights: Any, scripted: Any, rho: float, metrics: dict[str, Any]
+) -> dict[str, Any]:
+    """How an evaluation compares with the scripted controller's level ``scripted [K]``.
+
+    Per objective k, the policy's normalised return at the evaluation weight that favours k most
+    (``weights[:, k].argmax()``) against the script's; the script's expected utility (one point:
+    the front's and the conditioned one coincide) and hypervolume against the policy's
+    (``metrics``: the evaluation's rollout metrics).
+    """
+    returns = np.asarray(normalised_returns, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    level = np.asarray(scripted, dtype=np.float64)
+    favoured = returns[w.argmax(0), np.arange(w.shape[1])]  # [K]
+    script_eu = conditioned_utility(np.tile(level, (w.shape[0], 1)), w, rho)
+    return {
+        "scripted_normalised": level.tolist(),
+        "at_favouring_weight": favoured.tolist(),
+        "objectives_above": int((favoured > level).sum()),
+        "scripted_expected_utility": script_eu,
+        "expected_utility_conditioned": metrics["expected_utility_conditioned"],
+        "expected_utility": metrics["expected_utility"],
+        "hypervolume": metrics["hypervolume"],
+    }
 
 
 def objective_names(env: Any, k: int) -> list[str]:
@@ -138,6 +165,7 @@ def plot_progress(
         out / "objectives.png",
         names,
         title=title,
+        scripted=bounds.scripted_normalised(),
     )
     return {"front": front, "objectives": objectives}
 

@@ -61,6 +61,25 @@ def test_low_is_the_random_policy_high_the_analytic_best_and_a_heuristic_lies_be
     assert greedy[:4].sum() > bounds.low[:4].sum()
 
 
+def test_the_scripted_level_is_the_scenarios_script_from_the_same_starts(bounds):
+    make = make_env_factory(ENV)
+    script = make(3, 3).scenario.scripted_policy()
+    own = evaluate_fixed_weights(
+        lambda n: make(n, 3), script, torch.full((1, 6), 1 / 6), 40, 3, episodes=3, gamma=0.99
+    )
+    np.testing.assert_allclose(bounds.scripted, own["returns"][0].double().numpy())
+    np.testing.assert_allclose(bounds.scripted_discounted, own["returns_discounted"][0].numpy())
+    level = bounds.to_dict()["scripted_normalised"]
+    np.testing.assert_allclose(level, bounds.normalise(bounds.scripted))
+    assert np.all(np.asarray(level[:4]) <= 1.0 + 1e-9)  # never above the upper bound
+    assert ReturnBounds.from_dict(bounds.to_dict()).to_dict() == bounds.to_dict()
+    skipped = compute_bounds(
+        make_env_factory(ENV), max_steps=40, seed=3, episodes=3, gamma=0.99, scripted=False
+    )
+    assert skipped.scripted is None and "scripted" not in skipped.to_dict()
+    np.testing.assert_array_equal(skipped.low, bounds.low)  # the random level is unchanged
+
+
 def test_metrics_see_five_times_fewer_collisions_and_not_noise():
     """The sensitivity the worst-case reference point lacked (HV moved 1 % for 5x fewer collisions)."""
     low = np.array([0.0, 0.0, 0.0, 0.0, -200.0, -40.0])  # a random policy's returns

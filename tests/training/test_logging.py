@@ -152,14 +152,20 @@ def test_the_csv_logger_takes_the_same_names(tmp_path):
     summary = train(make_cfg(*SMALL), tmp_path)
     scalars = tmp_path / "logs" / "cimorl_resource_seed0" / "scalars"
     for name in summary["objectives"]:
-        for path in (f"train/return/{name}", f"eval/normalised/{name}", f"eval/random/{name}"):
-            assert (scalars / f"{path}.csv").exists(), path
+        for level in ("normalised", "random", "scripted"):
+            assert (scalars / f"eval/{level}/{name}.csv").exists(), (level, name)
+        assert (scalars / f"train/return/{name}.csv").exists(), name
     lines = (scalars / "eval" / "expected_utility_conditioned.csv").read_text().splitlines()
     assert [line.split(",")[0] for line in lines] == ["0", "40"]
     data = json.loads((tmp_path / "metrics.json").read_text())
     final = data["summary"]["final"]["expected_utility_conditioned"]
     assert float(lines[-1].split(",")[1]) == pytest.approx(final)
     assert data["evaluations"][-1]["metrics"]["expected_utility_conditioned"] == final
+    # the scripted controller's level, from the same starts, and the run against it
+    versus = data["summary"]["vs_scripted"]
+    assert versus["scripted_normalised"] == data["summary"]["bounds"]["scripted_normalised"]
+    assert versus["expected_utility_conditioned"] == final
+    assert 0 <= versus["objectives_above"] <= len(summary["objectives"])
 
 
 def test_the_conditioned_utility_scores_each_weight_at_its_own_return():
