@@ -6,5 +6,14 @@ from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.experts.actor import ExpertActor
 from cimorl.experts.momppi import MOMPPI, weighted_gaussian
 from cimorl.experts.monts import MONTS
+from cimorl.experts.tree import SearchTree
 
-__all__ = ["MOMPPI", "MONTS", "ExpertActor", "ExpertPolicy", "Planner", "weighted_gaussian"]
+__all__ = [
+    "MOMPPI",
+    "MONTS",
+    "ExpertActor",
+    "ExpertPolicy",
+    "Planner",
+    "SearchTree",
+    "weighted_gaussian",
+]

@@ -1,19 +1,19 @@
-"""Multi-objective Neural Tree Search (paper Sec. V, Alg. 1): the expert's Gaussian from a tree.
+"""Multi-objective Neural Tree Search: the expert's Gaussian from a tree.
 
-Neural Tree Expansion (Rivière et al.) with the multi-objective node score of Eq. (11): from a
-privileged state, ``T`` simulations each walk ``D`` levels down a search tree. At a node with
-fewer than ``branching`` children a new child is **expanded** by sampling an action from
+The CIMORL paper's Sec. V and Alg. 1: Neural Tree Expansion (Rivière et al.) with the paper's
+multi-objective node score (its Eq. (11)). From a privileged state, ``T`` simulations each walk
+``D`` levels down a search tree. At a node with fewer than ``branching`` children a new child is
+**expanded** by sampling an action from
 ``π(z, w)`` and stepping the scenario's pure dynamics; at a fully expanded node the walk
 **selects** the child maximising ``-V_max(Q(n')) + c1 N(n)^c3 / N(n')^c2``. The leaf gets the
 critic's value, and the discounted vector return is **backed up** along the path. The root's
 children, weighted by their visit counts, give the mean and standard deviation of the actions
 that created them: ``expert_loc``, ``expert_scale``.
 
-The tree is preallocated tensors batched over envs, laid out like DeepMind's mctx ``Tree``:
-``visits`` ``[E, M]``, ``children`` ``[E, M, branching]``, the value sums and the edge rewards
-``[E, M, N, K]``, the edge actions ``[E, M, N, dim]`` and the node states a TensorDict
-``[E, M]`` (``M = 1 + T D`` nodes). The Python loops run over simulations and depth, never over
-envs, nodes or children.
+The trees of a batch of envs are one :class:`~cimorl.experts.tree.SearchTree` (laid out like
+DeepMind's mctx ``Tree``: preallocated per-node tensors batched over envs, each field's shape in
+its docstring; ``M = 1 + T D`` nodes). The Python loops run over simulations and depth, never
+over envs, nodes or children.
 
 Readings of Alg. 1 where it cannot be implemented as printed (``docs/experts.md``):
 
@@ -40,6 +40,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.experts.momppi import weighted_gaussian
+from cimorl.experts.tree import ROOT_INDEX, SearchTree
 from cimorl.objectives.pareto import ParetoArchive
 
 __all__ = ["MONTS"]
@@ -119,84 +120,54 @@ class MONTS(Planner):
             )
         self.max_states = int(max_states)
         self.per_env = self.num_nodes
-        #: the last chunk's tree (visits, children, ...), for inspection and tests
-        self.last_tree: dict[str, torch.Tensor] = {}
+        #: the last chunk's search tree, for inspection and tests (``None`` before a search)
+        self.last_tree: SearchTree | None = None
 
     def _plan(self, state: TensorDictBase, weights: dict[str, torch.Tensor]) -> TensorDict:
         """The search from a flat batch of root states ``[E]``."""
         sc, groups = self.scenario, self.groups
-        e, m, b = state.shape[0], self.num_nodes, self.branching
-        n, k, dim = sc.group_size, sc.num_objectives, sc.dim
-        dev = state.device
-        ar = torch.arange(e, device=dev)
-        nodes = state.unsqueeze(1).expand(e, m).clone()  # [E, M]
-        visits = torch.zeros(e, m, device=dev)
-        children = torch.zeros(e, m, b, dtype=torch.long, device=dev)
-        num_children = torch.zeros(e, m, dtype=torch.long, device=dev)
-        terminal = torch.zeros(e, m, dtype=torch.bool, device=dev)
-        value_sum = {g: torch.zeros(e, m, n, k, device=dev) for g in groups}  # Σ returns via edge
-        edge_reward = {g: torch.zeros(e, m, n, k, device=dev) for g in groups}
-        edge_action = {g: torch.zeros(e, m, n, dim, device=dev) for g in groups}
-        free = torch.ones(e, dtype=torch.long, device=dev)  # next unused node
+        e, dev = state.shape[0], state.device
+        tree = SearchTree.from_root(
+            state,
+            groups,
+            num_nodes=self.num_nodes,
+            branching=self.branching,
+            agents=sc.group_size,
+            objectives=sc.num_objectives,
+            action_dim=sc.dim,
+        )
         root_obs = sc.observation_from_state(state)
         mask = self.masks(root_obs, groups)  # agents in play at the root
         nominal = self.values(root_obs, weights) if self.adversarial else None  # v0 per group
 
         with set_exploration_type(ExplorationType.RANDOM):
             for _ in range(self.simulations):
-                node = torch.zeros(e, dtype=torch.long, device=dev)
+                node = torch.full((e,), ROOT_INDEX, dtype=torch.long, device=dev)
                 alive = torch.ones(e, dtype=torch.bool, device=dev)
                 path, rewards = [], []
                 for _ in range(self.horizon):
-                    here = nodes[ar, node]  # [E]
+                    here = tree.node_state(node)  # [E]
                     obs = sc.observation_from_state(here)
                     # both moves for every env, kept where they apply (no branch per env)
                     actions = self.act(obs, weights)
                     new, _, _, reward = sc.transition(here, actions)
-                    expand = num_children[ar, node] < b
-                    chosen = self._select(node, children, visits, value_sum, weights, mask, nominal)
-                    target = torch.where(expand, free, chosen)
-                    ex, slot = ar[expand], free[expand]
-                    nodes[ex, slot] = new[expand]
-                    terminal[ex, slot] = sc.terminated(new)[expand]
-                    for g in groups:
-                        edge_reward[g][ex, slot] = reward[g][expand]
-                        edge_action[g][ex, slot] = actions[g][expand]
-                    parent = node[expand]
-                    children[ex, parent, num_children[ex, parent]] = slot
-                    num_children[ex, parent] += 1
-                    free = free + expand.long()
-                    live = alive.view(-1, 1, 1).to(visits.dtype)
-                    rewards.append({g: edge_reward[g][ar, target] * live for g in groups})
-                    alive = alive & ~terminal[ar, target]
-                    node = target
+                    expand = tree.expandable(node)
+                    chosen = self._select(tree, node, weights, mask, nominal)
+                    created = tree.add_child(node, expand, new, sc.terminated(new), reward, actions)
+                    node = torch.where(expand, created, chosen)
+                    step_rewards, alive = tree.enter(node, alive)
+                    rewards.append(step_rewards)
                     path.append(node)
-                leaf = self.values(sc.observation_from_state(nodes[ar, node]), weights)
-                live = alive.view(-1, 1, 1).to(visits.dtype)
-                ret = {g: leaf[g] * live for g in groups}
-                for depth in reversed(range(self.horizon)):  # the return through each edge
-                    through = path[depth]
-                    for g in groups:
-                        ret[g] = rewards[depth][g] + self.gamma * ret[g]
-                        value_sum[g][ar, through] += ret[g]
-                    visits[ar, through] += 1.0
-                visits[:, 0] += 1.0
+                leaf = self.values(sc.observation_from_state(tree.node_state(node)), weights)
+                tree.backup(path, rewards, leaf, alive, self.gamma)
 
-        self.last_tree = {
-            "visits": visits,
-            "children": children,
-            "num_children": num_children,
-            "value_sum": value_sum,
-            "edge_action": edge_action,
-        }
-        return self._distribution(e, ar, visits, children, num_children, edge_action)
+        self.last_tree = tree
+        return self._distribution(tree)
 
     def _select(
         self,
+        tree: SearchTree,
         node: torch.Tensor,
-        children: torch.Tensor,
-        visits: torch.Tensor,
-        value_sum: dict[str, torch.Tensor],
         weights: dict[str, torch.Tensor],
         mask: dict[str, torch.Tensor],
         nominal: dict[str, torch.Tensor] | None = None,
@@ -206,44 +177,29 @@ class MONTS(Planner):
         ``V_max`` sums the groups' :meth:`Planner.team_scores`. Only meaningful where ``node`` is
         fully expanded (every child slot is then a real child).
         """
-        e = node.shape[0]
-        ar = torch.arange(e, device=node.device).unsqueeze(-1)
-        kids = children[ar.squeeze(-1), node]  # [E, b]
-        n_kid = visits[ar, kids].clamp_min(1.0)  # [E, b]
-        q = {g: value_sum[g][ar, kids] / n_kid[..., None, None] for g in self.groups}
+        kids = tree.children_of(node)  # [E, b]
+        n_kid = tree.visits_of(kids).clamp_min(1.0)  # [E, b]
+        q = tree.mean_values(kids, n_kid)  # [E, b, N, K]
         scores = self.team_scores(
             {g: w.unsqueeze(1) for g, w in weights.items()},  # [E, 1, N, K]
-            q,  # [E, b, N, K]
+            q,
             None if nominal is None else {g: v.unsqueeze(1) for g, v in nominal.items()},
             {g: mk.unsqueeze(1) for g, mk in mask.items()},
         )
         deviation = sum(scores.values())  # [E, b]
-        n_here = visits[ar.squeeze(-1), node].clamp_min(1.0).unsqueeze(-1)  # [E, 1]
+        n_here = tree.visits_of(node).clamp_min(1.0).unsqueeze(-1)  # [E, 1]
         bonus = self.c1 * n_here.pow(self.c3) / n_kid.pow(self.c2)
         best = (bonus - deviation).argmax(-1, keepdim=True)
         return kids.gather(-1, best).squeeze(-1)
 
-    def _distribution(
-        self,
-        e: int,
-        ar: torch.Tensor,
-        visits: torch.Tensor,
-        children: torch.Tensor,
-        num_children: torch.Tensor,
-        edge_action: dict[str, torch.Tensor],
-    ) -> TensorDict:
+    def _distribution(self, tree: SearchTree) -> TensorDict:
         """GetDistribution: the root children's actions weighted by their visit counts."""
-        kids = children[:, 0]  # [E, b]
-        real = torch.arange(self.branching, device=kids.device) < num_children[:, 0, None]
-        counts = torch.where(
-            real, visits[ar.unsqueeze(-1), kids], torch.zeros_like(kids, dtype=visits.dtype)
-        )
-        omega = counts / counts.sum(-1, keepdim=True).clamp_min(1.0)  # [E, b]
+        omega, actions = tree.root_policy()  # [E, b], {g: [E, b, N, dim]}
+        e = omega.shape[0]
         out = {}
         for g in self.groups:
-            actions = edge_action[g][ar.unsqueeze(-1), kids]  # [E, b, N, dim]
-            loc, scale = weighted_gaussian(actions, omega, self.std_floor)
+            loc, scale = weighted_gaussian(actions[g], omega, self.std_floor)
             out[g] = TensorDict(
                 {"expert_loc": loc, "expert_scale": scale}, batch_size=(e, loc.shape[1])
             )
-        return TensorDict(out, batch_size=(e,), device=visits.device)
+        return TensorDict(out, batch_size=(e,), device=omega.device)
