@@ -7,7 +7,8 @@
   assignment, projection, regret) and the plain helpers it is built from;
 * :mod:`cimorl.objectives.value`: :class:`VectorGAE`, the vector advantage estimator;
 * :mod:`cimorl.objectives.ppo`: :class:`MultiObjectivePPOLoss`, the PPO-clip loss the two below
-  share (policy, expert, entropy and critic terms);
+  share (policy, expert, entropy and critic terms), with its keys in
+  :mod:`cimorl.objectives.ppo_keys` and its per-sample terms in :mod:`cimorl.objectives.ppo_terms`;
 * :mod:`cimorl.objectives.cimorl`: :class:`CIMORLLoss`; :mod:`cimorl.objectives.momappo`:
   :class:`MOMAPPOLoss`;
 * :mod:`cimorl.objectives.momix`: :class:`MOMixLoss`, MO-MIX's TD loss on the mixed Q-vector;

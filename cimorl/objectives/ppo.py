@@ -1,10 +1,13 @@
-"""The multi-objective, multi-agent PPO-clip loss that CIMORL and MOMAPPO share (paper Sec. V).
+"""The multi-objective, multi-agent PPO-clip loss that CIMORL and MOMAPPO share.
 
-:class:`MultiObjectivePPOLoss` is a TorchRL ``LossModule`` with one hook, ``_scalarise``, that maps
-the vector advantage ``[*B, N, K]`` to the team advantage ``[*B]``; :class:`CIMORLLoss` and
-:class:`MOMAPPOLoss` implement it. The PPO-clip surrogate and the advantage standardisation used by
-both the policy and the CIMORL weight term are the helpers below. Equations as implemented, signs
-and gradient paths: ``docs/objectives.md`` (section "Losses").
+The CIMORL paper's Sec. V. :class:`MultiObjectivePPOLoss` is a TorchRL ``LossModule`` with one
+hook, ``_scalarise``, that maps the vector advantage ``[*B, N, K]`` to the team advantage
+``[*B]``; :class:`CIMORLLoss` and :class:`MOMAPPOLoss` implement it. This file reads and checks
+the batch and assembles the loss; its parts: ``ppo_keys.py`` (the accepted keys, their group
+defaults, the expert's entries), ``ppo_terms.py`` (the per-sample expert, entropy and critic
+terms and the masked reduction), ``surrogate.py`` (the PPO-clip surrogate and the advantage
+standardisation, shared with the CIMORL weight term). Equations as implemented, signs and
+gradient paths: ``docs/objectives.md`` (section "Losses").
 
 Shapes: ``*B`` are the batch dims of the data (``[num_envs, T]`` from a collector, or one flat
 minibatch dim), ``N`` the agents of the group, ``K`` the objectives, ``d`` the action size.
@@ -14,8 +17,6 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
-from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -23,20 +24,23 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
-from torchrl.objectives.utils import ValueEstimators, _reduce, distance_loss
+from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import ValueEstimatorBase
 
 from cimorl._utils import as_tuple, check_shape, require
+from cimorl.objectives.ppo_keys import PPOKeys, expert_entries, group_defaults
+from cimorl.objectives.ppo_terms import (
+    REDUCTIONS,
+    CriticLossType,
+    critic_distance,
+    expert_distance,
+    masked_reduce,
+    policy_entropy,
+)
 from cimorl.objectives.surrogate import clipped_surrogate, standardise
 from cimorl.objectives.value import install_value_estimator
 
 __all__ = ["MultiObjectivePPOLoss"]
-
-CriticLossType = Literal["l2", "l1", "smooth_l1"]
-
-# keys of ``_AcceptedKeys`` that live at the root of the tensordict (team-shared signals);
-# every other default key lives under the group
-_ROOT_KEYS = frozenset({"done", "terminated"})
 
 
 class MultiObjectivePPOLoss(LossModule):
@@ -50,11 +54,13 @@ class MultiObjectivePPOLoss(LossModule):
     * ``loss_policy = alpha* E[-min(rho Â, clip(rho, 1 - eps, 1 + eps) Â)]``, ``Â`` the team
       advantage, standardised over the batch when ``normalize_advantage``;
     * ``loss_expert = expert_coeff (1 - alpha*) E[||mu* - mu||^2 + ||sigma* - sigma||^2]``
-      (Eq. (12), the expert loss), when the expert term is on (``use_expert``); without it the
-      entry is absent and ``loss_policy`` is the plain PPO-clip term (``alpha*`` is ignored);
+      (the paper's Eq. (12), the expert loss), when the expert term is on (``use_expert``);
+      without it the entry is absent and ``loss_policy`` is the plain PPO-clip term (``alpha*``
+      is ignored);
     * ``loss_entropy = -entropy_coeff E[H(pi_theta)]``;
     * ``loss_critic = critic_coeff E[sum_i (V_phi(z, w)_i - V_target_i)^2]`` over all ``K``
-      objectives (Sec. V, the critic loss ``J_V``; ``loss_critic_type`` picks the distance).
+      objectives (the paper's critic loss ``J_V``, Sec. V; ``loss_critic_type`` picks the
+      distance).
 
     The sum of the ``loss_*`` entries is the objective to minimise. ``E`` is a mean over the batch
     dims and the agents (agents outside ``agent_mask`` left out, when the batch has one).
@@ -84,7 +90,7 @@ class MultiObjectivePPOLoss(LossModule):
         entropy_coeff: ``alpha_H`` (paper: 0.02).
         critic_coeff: weight of ``loss_critic``.
         expert_coeff: weight of ``loss_expert``.
-        alpha: initial ``alpha*`` of Eq. (12), in ``[0, 1]``; decay it to 0 with
+        alpha: initial ``alpha*`` of the paper's Eq. (12), in ``[0, 1]``; decay it to 0 with
             :meth:`set_alpha` or :meth:`anneal_alpha`.
         use_expert: whether the expert term is on. ``None`` (default): when the batch holds
             ``expert_loc`` and ``expert_scale``. ``True``: the algorithm trains with an expert,
@@ -117,42 +123,8 @@ class MultiObjectivePPOLoss(LossModule):
         ['loss_critic', 'loss_entropy', 'loss_policy']
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys the loss reads and writes (rename with ``set_keys``).
-
-        Attributes:
-            advantage: vector advantage ``[*B, N, K]``, written by the value estimator.
-            value_target: critic target ``[*B, N, K]``, written by the value estimator.
-            value: critic output ``[*B, N, K]``; read by the value estimator, j_max and regret.
-            reward: vector reward, read under ``"next"`` by the value estimator.
-            done: done flag, read under ``"next"`` by the value estimator.
-            terminated: terminated flag, read under ``"next"`` by the value estimator.
-            action: the stored action.
-            action_log_prob: its log-probability at collection.
-            loc: mean ``mu`` of the Gaussian, written by the actor.
-            scale: standard deviation ``sigma`` of the Gaussian, written by the actor.
-            expert_loc: expert mean ``mu*`` (see ``use_expert``).
-            expert_scale: expert standard deviation ``sigma*`` (see ``use_expert``).
-            weights: the stored objective weights ``[*B, N, K]``.
-            agent_mask: optional ``[*B, N]`` bool, agents that take part (alive).
-        """
-
-        advantage: NestedKey = ("agents", "advantage")
-        value_target: NestedKey = ("agents", "value_target")
-        value: NestedKey = ("agents", "state_value")
-        reward: NestedKey = ("agents", "reward")
-        done: NestedKey = "done"
-        terminated: NestedKey = "terminated"
-        action: NestedKey = ("agents", "action")
-        action_log_prob: NestedKey = ("agents", "action_log_prob")
-        loc: NestedKey = ("agents", "loc")
-        scale: NestedKey = ("agents", "scale")
-        expert_loc: NestedKey = ("agents", "expert_loc")
-        expert_scale: NestedKey = ("agents", "expert_scale")
-        weights: NestedKey = ("agents", "weights")
-        agent_mask: NestedKey = ("agents", "mask")
-
+    #: the keys read and written (:class:`~cimorl.objectives.ppo_keys.PPOKeys`; ``set_keys``)
+    _AcceptedKeys = PPOKeys
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     default_value_estimator = ValueEstimators.GAE
@@ -201,7 +173,7 @@ class MultiObjectivePPOLoss(LossModule):
             raise ValueError(
                 f"loss_critic_type must be 'l2', 'l1' or 'smooth_l1', got {loss_critic_type!r}"
             )
-        if reduction not in ("mean", "sum"):
+        if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
         if not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon}")
@@ -226,11 +198,7 @@ class MultiObjectivePPOLoss(LossModule):
         self.register_coeff_buffer("expert_coeff", float(expert_coeff), device=device)
         self.register_coeff_buffer("alpha", 1.0, device=device)
         self.set_alpha(alpha)
-        prefix = as_tuple(group)
-        self._group_defaults = {
-            f.name: f.default if f.name in _ROOT_KEYS else (*prefix, *as_tuple(f.default)[1:])
-            for f in fields(self._AcceptedKeys)
-        }
+        self._group_defaults = group_defaults(self._AcceptedKeys, group)
         self.set_keys(**self._group_defaults)
 
     # ------------------------------------------------------------------ keys and schedules
@@ -277,7 +245,8 @@ class MultiObjectivePPOLoss(LossModule):
         return ()
 
     def set_alpha(self, value: float) -> None:
-        """Set ``alpha*`` of Eq. (12), the weight of the PPO term (the expert gets ``1 - alpha*``).
+        """Set ``alpha*`` of the paper's Eq. (12): the weight of the PPO term (the expert's is
+        ``1 - alpha*``).
 
         Args:
             value: in ``[0, 1]``; the paper decays it from 1 to 0 over training.
@@ -368,11 +337,13 @@ class MultiObjectivePPOLoss(LossModule):
         return mask
 
     def _reduce(self, loss: Tensor, mask: Tensor | None) -> Tensor:
-        return _reduce(loss, self.reduction, mask=mask)
+        """``loss`` ``[*B, N]`` reduced with :attr:`reduction` over the agents in play."""
+        return masked_reduce(loss, self.reduction, mask)
 
     @staticmethod
     def _mean(x: Tensor, mask: Tensor | None) -> Tensor:
-        return _reduce(x.detach(), "mean", mask=mask)
+        """The detached mean of a diagnostic ``[*B, N]`` over the agents in play."""
+        return masked_reduce(x.detach(), "mean", mask)
 
     def _inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """``(advantage, value, weights, mask)`` from the data, shape-checked."""
@@ -391,29 +362,7 @@ class MultiObjectivePPOLoss(LossModule):
 
     def _expert(self, td: TensorDictBase) -> tuple[Tensor, Tensor] | None:
         """``(expert_loc, expert_scale)`` when the expert term is on (``use_expert``), else ``None``."""
-        if self.use_expert is False:
-            return None
-        tk = self.tensor_keys
-        loc, scale = td.get(tk.expert_loc, None), td.get(tk.expert_scale, None)
-        missing = [
-            f"{key!r} ({name})"
-            for name, key, value in (
-                ("expert_loc", tk.expert_loc, loc),
-                ("expert_scale", tk.expert_scale, scale),
-            )
-            if value is None
-        ]
-        if missing and self.use_expert:
-            raise ValueError(
-                f"{type(self).__name__}: use_expert=True but the batch has no "
-                f"{' and '.join(missing)}; collect with the expert or set use_expert=None/False"
-            )
-        if len(missing) == 1:
-            raise ValueError(
-                f"{type(self).__name__}: the batch has one expert key but not {missing[0]}; "
-                "give both or neither"
-            )
-        return None if missing else (loc, scale)
+        return expert_entries(td, self.tensor_keys, self.use_expert, type(self).__name__)
 
     # ------------------------------------------------------------------ the scalarisation hook
     @abc.abstractmethod
@@ -492,16 +441,12 @@ class MultiObjectivePPOLoss(LossModule):
             loc, scale = self._require(td, "loc"), self._require(td, "scale")
             self._check("expert_loc", expert_loc, loc.shape, " (the actor's loc)")
             self._check("expert_scale", expert_scale, scale.shape, " (the actor's scale)")
-            imitation = distance_loss(expert_loc.detach(), loc, "l2").sum(-1)  # ||mu* - mu||^2
-            imitation = imitation + distance_loss(expert_scale.detach(), scale, "l2").sum(-1)
+            imitation = expert_distance(expert_loc, expert_scale, loc, scale)  # [*B, N]
             out.set(
                 "loss_expert",
                 self.expert_coeff * (1.0 - self.alpha) * self._reduce(imitation, mask),
             )
-        try:
-            entropy = dist.entropy()
-        except NotImplementedError:
-            entropy = -dist.log_prob(dist.rsample())
+        entropy = policy_entropy(dist)
         out.set("loss_entropy", -self.entropy_coeff * self._reduce(entropy, mask))
         out.set("entropy", self._mean(entropy, mask))
         out.set("clip_fraction", self._mean(clipped, mask))
@@ -528,5 +473,5 @@ class MultiObjectivePPOLoss(LossModule):
                 f"{type(self).__name__}: the critic did not write {self.tensor_keys.value!r}"
             )
         self._check("value_target", target, pred.shape, " (the critic's output)")
-        squared = distance_loss(pred, target, self.loss_critic_type).sum(-1)  # [*B, N]
+        squared = critic_distance(pred, target, self.loss_critic_type)  # [*B, N]
         return self.critic_coeff * self._reduce(squared, mask)

@@ -24,6 +24,8 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 import cimorl.objectives.cimorl
 import cimorl.objectives.momappo
 import cimorl.objectives.ppo
+import cimorl.objectives.ppo_keys
+import cimorl.objectives.ppo_terms
 import cimorl.objectives.utils
 import cimorl.objectives.value
 from cimorl.envs import ResourceAssignmentEnv
@@ -113,6 +115,8 @@ def _expert(td: TensorDictBase, group: str = "agents") -> TensorDictBase:
     [
         cimorl.objectives.value,
         cimorl.objectives.ppo,
+        cimorl.objectives.ppo_keys,
+        cimorl.objectives.ppo_terms,
         cimorl.objectives.cimorl,
         cimorl.objectives.momappo,
         cimorl.objectives.utils,
