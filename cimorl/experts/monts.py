@@ -81,7 +81,7 @@ class MONTS(Planner):
         >>> out = expert(env.reset()["state"], {"agents": torch.full((2, 5, 6), 1 / 6)})
         >>> out["agents", "expert_loc"].shape
         torch.Size([2, 5, 2])
-        >>> expert.last_tree["visits"][:, 0]  # the root: one visit per simulation
+        >>> expert.last_tree.visits[:, 0]  # the root: one visit per simulation
         tensor([6., 6.])
     """
 
