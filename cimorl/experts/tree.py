@@ -106,7 +106,9 @@ class SearchTree:
             device=dev,
         )
 
-    def __getitem__(self, index):
+    def __getitem__(
+        self, index: str | int | slice | torch.Tensor | tuple
+    ) -> torch.Tensor | TensorDict | SearchTree:
         """A field by name (``tree["visits"]``), else the trees at ``index`` of the env batch."""
         if isinstance(index, str):
             return self.get(index)
@@ -117,16 +119,13 @@ class SearchTree:
         """``b``, the child slots of a node."""
         return self.children.shape[-1]
 
-    def _envs(self) -> torch.Tensor:
-        return torch.arange(self.batch_size[0], device=self.visits.device)
-
     def node_state(self, node: torch.Tensor) -> TensorDictBase:
         """The state of node ``node[e]`` of every tree ``[E]``."""
-        return self.state[self._envs(), node]
+        return self.state[_envs(node), node]
 
     def expandable(self, node: torch.Tensor) -> torch.Tensor:
         """``[E]`` bool: whether node ``node[e]`` has fewer than ``b`` children."""
-        return self.num_children[self._envs(), node] < self.branching
+        return self.num_children[_envs(node), node] < self.branching
 
     def add_child(
         self,
@@ -145,31 +144,36 @@ class SearchTree:
             ``[E]`` the new nodes' indices (the next unused node where not ``where``).
         """
         new = self.next_node
-        ex, slot = self._envs()[where], new[where]
+        ex, slot = _envs(new)[where], new[where]
         self.state[ex, slot] = state[where]
         self.terminal[ex, slot] = terminal[where]
-        for g in self.edge_reward.keys():
-            self.edge_reward[g][ex, slot] = reward[g][where]
-            self.edge_action[g][ex, slot] = action[g][where]
+        edge_reward, edge_action, num_children = (
+            self.edge_reward,
+            self.edge_action,
+            self.num_children,
+        )
+        for g in edge_reward.keys():
+            edge_reward[g][ex, slot] = reward[g][where]
+            edge_action[g][ex, slot] = action[g][where]
         owner = parent[where]
-        self.children[ex, owner, self.num_children[ex, owner]] = slot
-        self.num_children[ex, owner] += 1
+        self.children[ex, owner, num_children[ex, owner]] = slot
+        num_children[ex, owner] += 1
         self.next_node = new + where.long()
         return new
 
     def children_of(self, node: torch.Tensor) -> torch.Tensor:
         """``[E, b]`` the child slots of node ``node[e]`` (real children where it is full)."""
-        return self.children[self._envs(), node]
+        return self.children[_envs(node), node]
 
     def visits_of(self, nodes: torch.Tensor) -> torch.Tensor:
         """``N`` of ``nodes`` ``[E, ...]`` (indices into each env's tree)."""
-        envs = self._envs().view(-1, *(1,) * (nodes.ndim - 1))
+        envs = _envs(nodes).view(-1, *(1,) * (nodes.ndim - 1))
         return self.visits[envs, nodes]
 
     def mean_values(self, nodes: torch.Tensor, visits: torch.Tensor) -> dict[str, torch.Tensor]:
         """``Q = V / N`` ``{g: [E, c, N, K]}`` of ``nodes`` ``[E, c]``, given their (floored)
         ``visits`` ``[E, c]``."""
-        envs = self._envs().unsqueeze(-1)
+        envs = _envs(nodes).unsqueeze(-1)
         return {
             g: self.value_sum[g][envs, nodes] / visits[..., None, None]
             for g in self.value_sum.keys()
@@ -180,8 +184,9 @@ class SearchTree:
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """A walk's step into ``node`` ``[E]``: the edge rewards (zero where the walk ended at a
         terminal node, ``alive`` false) and whether the walk is alive after the step."""
-        envs, live = self._envs(), alive.view(-1, 1, 1).to(self.visits.dtype)
-        rewards = {g: r[envs, node] * live for g, r in self.edge_reward.items()}
+        envs, edge_reward = _envs(node), self.edge_reward
+        live = alive.view(-1, 1, 1).to(self.visits.dtype)
+        rewards = {g: edge_reward[g][envs, node] * live for g in edge_reward.keys()}
         return rewards, alive & ~self.terminal[envs, node]
 
     def backup(
@@ -203,24 +208,34 @@ class SearchTree:
             alive: ``[E]`` whether the walk reached the leaf without a terminal node.
             gamma: the discount.
         """
-        envs, live = self._envs(), alive.view(-1, 1, 1).to(self.visits.dtype)
+        visits, value_sum = self.visits, self.value_sum
+        envs, live = _envs(alive), alive.view(-1, 1, 1).to(visits.dtype)
         ret = {g: v * live for g, v in leaf.items()}
         for depth in reversed(range(len(path))):
             through = path[depth]
             for g in ret:
                 ret[g] = rewards[depth][g] + gamma * ret[g]
-                self.value_sum[g][envs, through] += ret[g]
-            self.visits[envs, through] += 1.0
-        self.visits[:, ROOT_INDEX] += 1.0
+                value_sum[g][envs, through] += ret[g]
+            visits[envs, through] += 1.0
+        visits[:, ROOT_INDEX] += 1.0
 
     def root_policy(self) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """GetDistribution's inputs: the root children's visit shares ``omega`` ``[E, b]`` (zero
         on empty slots) and the actions that created them ``{g: [E, b, N, dim]}``."""
-        envs = self._envs().unsqueeze(-1)
         kids = self.children[:, ROOT_INDEX]  # [E, b]
-        real = torch.arange(self.branching, device=kids.device) < self.num_children[:, 0, None]
+        envs = _envs(kids).unsqueeze(-1)
+        real = (
+            torch.arange(self.branching, device=kids.device)
+            < self.num_children[:, ROOT_INDEX, None]
+        )
         counts = torch.where(
             real, self.visits[envs, kids], torch.zeros_like(kids, dtype=self.visits.dtype)
         )
         omega = counts / counts.sum(-1, keepdim=True).clamp_min(1.0)
         return omega, {g: a[envs, kids] for g, a in self.edge_action.items()}
+
+
+def _envs(like: torch.Tensor) -> torch.Tensor:
+    """``0 .. E-1`` on ``like``'s device, ``like`` a per-env tensor ``[E, ...]``: the env half of
+    every advanced index into the trees."""
+    return torch.arange(like.shape[0], device=like.device)
