@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from hydra import compose, initialize_config_module
 
 from cimorl.apps.config import register_configs
@@ -20,6 +21,8 @@ TINY = [
     "experiment.kmeans_clusters=4",
     "experiment.progress=false",
     "experiment.checkpoint_every=1",
+    # matplotlib is most of a tiny run's time: the tests that look at the figures turn them on
+    "experiment.plots=false",
 ]
 #: attacker-defender at its smallest: 2 teams of 2
 SMALL_TEAMS = ["env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"]
@@ -58,3 +61,9 @@ TINY_RUNS = {
     # off-policy, discrete moves, one mixer per team
     "momix": ["algo=momix", "env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"],
 }
+
+
+def tiered(values, default) -> list:
+    """``values`` as parameters: those in ``default`` in the default tier, the rest marked
+    ``integration`` (they run in CI's second tier, ``pytest -m integration``)."""
+    return [v if v in default else pytest.param(v, marks=pytest.mark.integration) for v in values]

@@ -94,6 +94,9 @@ EXTERNAL = frozenset(
         "FigureCanvasAgg",
         "KMeans",
         "Path",
+        # MOMAland's wrappers (the keep_inactive face is tested with them)
+        "CentraliseAgent",
+        "RecordEpisodeStatistics",
         # methods of torch.nn.Module / TensorDict / EnvBase the docs call
         "buffers",
         "clone",
@@ -109,7 +112,20 @@ EXTERNAL = frozenset(
 )
 #: third-party packages: a dotted name or a call that starts with one is theirs
 EXTERNAL_PACKAGES = frozenset(
-    {"torch", "torchrl", "tensordict", "np", "numpy", "moocore", "matplotlib", "sklearn", "hydra"}
+    {
+        "torch",
+        "torchrl",
+        "tensordict",
+        "np",
+        "numpy",
+        "moocore",
+        "matplotlib",
+        "sklearn",
+        "hydra",
+        "wandb",
+        "optuna",
+        "momaland",
+    }
 )
 #: names that look like code but are not Python names of cimorl: Hydra's hidden group of config
 #: schemas, symbols of the paper's Alg. 1 (``Expand(n)``, ``Tree``) and of its equations (``Xi``)

@@ -83,6 +83,8 @@ def _app(cfg: DictConfig) -> None:
 def headline(m: dict) -> str:
     """One front's metrics in words: a one-point front or a zero volume says what it means."""
     text = f"expected utility {m['expected_utility']:.4g}, "
+    if "expected_utility_conditioned" in m:  # rollouts: what the policy does at each weight
+        text += f"of the conditioned policy {m['expected_utility_conditioned']:.4g}, "
     if m["cardinality"] < 2:
         text += "one non-dominated point (a degenerate front: no trade-off across the weights)"
     else:

@@ -25,7 +25,7 @@ from cimorl.training.bounds import ReturnBounds
 from cimorl.training.checkpoint import load_checkpoint, load_policy
 from cimorl.training.envs import EnvFactory, make_env_factory
 from cimorl.training.evaluator import Evaluator
-from cimorl.training.report import objective_names, to_jsonable
+from cimorl.training.report import conditioned_utility, objective_names, to_jsonable
 from cimorl.training.validation import validate_device, validate_ref_point
 
 __all__ = ["FILES", "evaluate_checkpoint"]
@@ -161,6 +161,10 @@ def evaluate_checkpoint(
     )
     ev = evaluator.evaluate(
         algorithm, iteration=state["run"]["iteration"], frames=state["run"]["frames"]
+    )
+    # as training reports it: the utility of what the policy does at each weight it is given
+    ev["metrics"]["expected_utility_conditioned"] = conditioned_utility(
+        ev["normalised_returns"], evaluator.weights.cpu().numpy(), evaluator.rho
     )
     out.mkdir(parents=True, exist_ok=True)
     stability = _stability(algorithm, make_env, cfg)

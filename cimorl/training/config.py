@@ -78,6 +78,7 @@ class ExperimentConfig:
     collector: str = MISSING  # sync | multi | distributed
     collector_workers: int = MISSING
     progress: bool = MISSING
+    plots: bool = MISSING  # draw the run's figures (front, objectives, ...); false: metrics only
     stop_after: int | None = None  # stop after this many iterations (tests of resume)
     objective: str = MISSING  # the final metric the app returns (what a sweep maximises)
 

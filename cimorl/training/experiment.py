@@ -266,7 +266,7 @@ class Experiment:
             "expected_utility_conditioned", self._conditioned(evaluation)
         )
         log_evaluation(self.logger, evaluation, self.names, self.levels)
-        if plots and wants_media(self.logger):
+        if plots and self.cfg.experiment.plots and wants_media(self.logger):
             files = plot_progress(self.out, self.state, self.names, self.evaluator, self._title)
             log_images(
                 self.logger, {f"plots/{k}": p for k, p in files.items()}, evaluation["frames"]
@@ -404,8 +404,9 @@ class Experiment:
             self.out, summary=summary, initial=initial, final=final, state=state, config=config
         )
         write_csv(self.out / "metrics.csv", state.history)
-        files = plot_run(self.out, state, self.names, self.evaluator, self._title)
-        log_images(self.logger, {f"plots/{k}": p for k, p in files.items()}, state.frames)
+        if cfg.experiment.plots:
+            files = plot_run(self.out, state, self.names, self.evaluator, self._title)
+            log_images(self.logger, {f"plots/{k}": p for k, p in files.items()}, state.frames)
         log_summary(
             self.logger,
             {

@@ -92,6 +92,7 @@ def test_privileged_state_never_reaches_the_policy():
         torch.testing.assert_close(poisoned[key], clean[key])
 
 
+@pytest.mark.integration
 def test_a_multi_process_collector_trains_with_the_expert(tmp_path):
     """Workers collect; the expert plans in the main process with its current networks."""
     from cimorl.training import Experiment

@@ -139,6 +139,7 @@ TOY = [
 ]
 
 
+@pytest.mark.integration
 def test_momix_learns_each_extreme_weights_best_joint_action():
     torch.manual_seed(0)
     env = coordination_env()

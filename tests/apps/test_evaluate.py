@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _common import TINY_RUNS
+from _common import TINY_RUNS, tiered
 
 from cimorl.apps.evaluate import main
 from cimorl.errors import ConfigError
@@ -33,7 +33,7 @@ def finite(values) -> bool:
     return bool(np.isfinite(np.asarray(values, dtype=np.float64)).all())
 
 
-@pytest.mark.parametrize("algo", list(RUNS))
+@pytest.mark.parametrize("algo", tiered(list(RUNS), ["cimorl", "momix"]))
 def test_evaluate_checkpoint_writes_metrics_and_plots(algo, checkpoints, tmp_path):
     result = evaluate_checkpoint(checkpoints[algo], tmp_path, **EVAL[algo])
     for name in FILES.values():
@@ -81,6 +81,7 @@ def test_the_reference_point_is_in_normalised_units_and_recorded(checkpoints, tm
         assert math.isfinite(low[part]["hypervolume"])
 
 
+@pytest.mark.integration
 def test_sampled_actions_are_recorded_and_reproducible(checkpoints, tmp_path):
     mean = evaluate_checkpoint(checkpoints["cimorl"], tmp_path / "m")
     sampled = evaluate_checkpoint(checkpoints["cimorl"], tmp_path / "s", eval_actions="sample")
@@ -123,6 +124,7 @@ def test_the_headline_names_degenerate_fronts_and_empty_volumes():
     assert "no point beats the reference point" in none and "7 non-dominated points" in none
 
 
+@pytest.mark.integration
 def test_console_form_runs_as_a_module(checkpoints, tmp_path):
     out = tmp_path / "eval"
     done = subprocess.run(

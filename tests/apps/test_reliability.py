@@ -242,6 +242,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in r.items() if k != "time_s"} for r in csv.DictReader(f)]
 
 
+@pytest.mark.integration
 def test_sigint_saves_the_iteration_says_one_line_and_resumes_to_the_same_result(tmp_path):
     budget = ["experiment.total_frames=600", "experiment.eval_every=0"]  # 30 iterations
     run = tmp_path / "interrupted"

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from _common import TINY, make_cfg
+from _common import TINY, make_cfg, tiered
 from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
@@ -22,15 +22,17 @@ CONF = Path(__file__).resolve().parents[2] / "cimorl" / "conf"
 ALGOS = sorted(p.stem for p in (CONF / "algo").glob("*.yaml"))
 
 
+FIGURES = ("front.png", "learning_curves.png", "objectives.png", "critic_front.png")
+
+
 def check_run(out: Path, summary: dict) -> None:
-    for name in (
-        "metrics.json",
-        "metrics.csv",
-        "front.png",
-        "learning_curves.png",
-        "checkpoint.pt",
-    ):
+    for name in ("metrics.json", "metrics.csv", "checkpoint.pt"):
         assert (out / name).exists() and (out / name).stat().st_size > 0, name
+    if yaml.safe_load((out / "config.yaml").read_text())["experiment"]["plots"]:
+        for name in FIGURES:
+            assert (out / name).stat().st_size > 0, name
+    else:  # experiment.plots=false: metrics only
+        assert not list(out.glob("*.png"))
     data = json.loads((out / "metrics.json").read_text())
     for part in ("initial", "final"):
         for key in ("hypervolume", "expected_utility"):
@@ -42,8 +44,6 @@ def check_run(out: Path, summary: dict) -> None:
     last = data["evaluations"][-1]
     assert last["metrics"]["normalisation"] == {"low": bounds["low"], "high": bounds["high"]}
     assert len(last["returns"][0]) == len(last["normalised_returns"][0]) == k
-    for name in ("objectives.png", "critic_front.png"):
-        assert (out / name).stat().st_size > 0, name
     assert summary["frames"] == 40
     assert all(math.isfinite(v) for row in data["evaluations"] for r in row["returns"] for v in r)
 
@@ -52,13 +52,21 @@ def check_run(out: Path, summary: dict) -> None:
 NEEDS = {"momappo_multi": ["algo.num_policy_weights=2"]}  # one iteration per policy
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+#: one tiny run per algorithm family in the default tier (PPO, with an expert, off-policy, one
+#: policy per weight); the other algorithms run in the integration tier
+FAMILIES = ("cimorl", "cimorl_mppi", "momix", "momappo_multi")
+
+
+@pytest.mark.parametrize("algo", tiered(ALGOS, FAMILIES))
 def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path):
-    summary = train(make_cfg(f"algo={algo}", *NEEDS.get(algo, [])), tmp_path)
+    plots = ["experiment.plots=true"] if algo == "cimorl" else []  # the figures, once
+    summary = train(make_cfg(f"algo={algo}", *NEEDS.get(algo, []), *plots), tmp_path)
     check_run(tmp_path, summary)
 
 
-@pytest.mark.parametrize("algo", ["cimorl", "momappo", "cimorl_mppi", "cimorl_ts"])
+@pytest.mark.parametrize(
+    "algo", tiered(["cimorl", "momappo", "cimorl_mppi", "cimorl_ts"], ["cimorl"])
+)
 def test_attack_defend_runs_with_one_shared_policy(algo, tmp_path):
     cfg = make_cfg(
         "env=attack_defend", f"algo={algo}", "env.options.n_teams=2", "env.options.n_agents=2"
@@ -106,6 +114,7 @@ def _rows(run: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k != "time_s"} for row in csv.DictReader(f)]
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("algo", ["cimorl", "momix"])  # on-policy, and off-policy with a replay
 def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(algo, tmp_path):
     budget = ["experiment.total_frames=60", "experiment.eval_every=1", f"algo={algo}"]
@@ -190,6 +199,7 @@ def _cli(*args: str, cwd: Path, code: int = 0) -> str:
     return done.stdout + done.stderr
 
 
+@pytest.mark.integration
 def test_multirun_over_two_seeds_writes_two_job_directories(tmp_path):
     out = _cli("--multirun", "seed=0,1", f"hydra.sweep.dir={tmp_path / 'sweep'}", cwd=tmp_path)
     jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir())
@@ -199,6 +209,7 @@ def test_multirun_over_two_seeds_writes_two_job_directories(tmp_path):
     assert out.count("expected utility: initial") == 2
 
 
+@pytest.mark.integration
 def test_submitit_local_launcher_runs(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     _cli(
@@ -259,6 +270,7 @@ def test_a_refused_run_leaves_no_directory_and_no_log_line_behind(tmp_path):
     assert sorted(p.name for p in held.iterdir()) == ["metrics.json", "train.log"]
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("collector", ["multi", "distributed"])
 def test_multi_process_collectors_start_two_workers(collector, tmp_path):
     cfg = make_cfg(f"experiment.collector={collector}", "experiment.collector_workers=2")
@@ -267,6 +279,7 @@ def test_multi_process_collectors_start_two_workers(collector, tmp_path):
     assert (tmp_path / "metrics.json").exists()
 
 
+@pytest.mark.integration
 def test_wandb_logger_runs_offline(quiet_wandb, tmp_path):
     summary = train(make_cfg("logger=wandb"), tmp_path)
     assert math.isfinite(summary["final"]["hypervolume"])
@@ -274,6 +287,7 @@ def test_wandb_logger_runs_offline(quiet_wandb, tmp_path):
     assert runs, "wandb wrote no offline run"
 
 
+@pytest.mark.integration
 def test_a_failing_run_keeps_its_last_checkpoint_intact(tmp_path, monkeypatch):
     import torch
 
@@ -340,6 +354,7 @@ def test_pettingzoo_copies_differ_and_building_them_leaves_the_global_rng_alone(
     env.close()
 
 
+@pytest.mark.integration
 def test_a_short_run_visibly_learns(tmp_path):
     """The final policy beats the initial one on the same evaluation weights and seeds."""
     cfg = make_cfg(

@@ -98,6 +98,7 @@ def test_benchmark_runs(name, capsys, tmp_path, tiny_checkpoints):
     assert out.strip(), f"{name} printed nothing"
 
 
+@pytest.mark.integration
 def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     """The checks follow the run's files: a doctored run that meets every criterion holds all."""
     import json

@@ -96,6 +96,7 @@ def test_config_and_connections_are_checked():
         MAVLinkSwarmEnv("racing")
 
 
+@pytest.mark.integration
 def test_reset_flies_every_vehicle_to_the_start_and_measures_it():
     env = make_env(start_tolerance=0.02)
     start = env.scenario.reset((), torch.Generator().manual_seed(7))
@@ -107,6 +108,7 @@ def test_reset_flies_every_vehicle_to_the_start_and_measures_it():
     assert torch.allclose(env.arena.to_ned(measured)[:, :2].float(), ned, atol=0.3)
 
 
+@pytest.mark.integration
 def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_log(tmp_path):
     """100 steps at 20 Hz, waypoints from a seeded generator: positions and returns against the
     simulated scenario stepped with the same references from the same measured start (the
@@ -153,6 +155,7 @@ def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_l
     assert record["meta"]["objectives"] == list(env.scenario.objective_names)
 
 
+@pytest.mark.integration
 def test_frozen_or_delayed_telemetry_makes_that_vehicle_hold_and_is_counted():
     env = make_env()
     env.reset()
@@ -169,6 +172,7 @@ def test_frozen_or_delayed_telemetry_makes_that_vehicle_hold_and_is_counted():
     assert env.counters["stale"] >= 2
 
 
+@pytest.mark.integration
 def test_a_lost_link_holds_then_lands_and_the_others_fly_on():
     env = make_env(link_lost_after=0.2, land_after=0.3)
     env.reset()
@@ -257,6 +261,7 @@ def test_malformed_unknown_and_foreign_messages_are_ignored_and_counted():
     assert not out["agents", "holding"].any()
 
 
+@pytest.mark.integration
 def test_start_up_refuses_a_vehicle_without_heartbeat_or_ack():
     base = free_ports(3)
     # the env listens before the swarm starts: the first heartbeats arrive at once
@@ -303,6 +308,7 @@ def test_an_exception_inside_the_flight_still_lands_the_vehicles():
     assert all(s.landing for s in swarm.states)
 
 
+@pytest.mark.integration
 def test_the_step_loop_keeps_its_rate_without_drift():
     env = make_env()
     env.reset()

@@ -159,6 +159,7 @@ def test_keys_and_custom_group():
 
 
 # ---------------------------------------------------------------------------- Lemma 3
+@pytest.mark.integration
 @pytest.mark.parametrize("integrator", ["rk4", "euler"])
 def test_lemma3_box_holds_and_x1_obeys_its_bound_over_2000_substeps(integrator):
     """x2 stays in [-B, B] (projection), |x1(n) - x1(0)| <= n dt 2 W_B B (exact), all finite.

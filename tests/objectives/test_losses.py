@@ -732,6 +732,7 @@ def _evaluate(m, steps: int, n_envs: int = 64) -> torch.Tensor:
     return tchebycheff_scalarisation(weights, returns, rho=0.01)  # [E]
 
 
+@pytest.mark.integration
 def test_ppo_loop_improves_the_scalarised_return():
     """Collector + CIMORLLoss + Adam, 24 iterations of 200 frames, beat the random initial policy.
 

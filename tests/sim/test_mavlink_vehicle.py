@@ -85,6 +85,7 @@ def setpoint(link, x: float, y: float, z: float, system: int = 1) -> None:
     )
 
 
+@pytest.mark.integration
 def test_a_vehicle_flies_to_its_setpoint_and_reports_at_50_hz():
     base = free_base(2)
     links = [ground(base), ground(base + 1)]  # listening first: the first heartbeat arrives
@@ -114,6 +115,7 @@ def test_a_vehicle_flies_to_its_setpoint_and_reports_at_50_hz():
             link.close()
 
 
+@pytest.mark.integration
 def test_commands_are_acknowledged_and_unknown_ones_refused():
     base = free_base(1)
     link = ground(base)
@@ -136,6 +138,7 @@ def test_commands_are_acknowledged_and_unknown_ones_refused():
         link.close()
 
 
+@pytest.mark.integration
 def test_faults_drop_freeze_silence_delay_and_garbage():
     base = free_base(1)
     link = ground(base)
@@ -184,6 +187,7 @@ def test_closing_releases_everything_and_the_ports_can_be_reused():
         SimulatedSwarm(1, base, telemetry_hz=10)
 
 
+@pytest.mark.integration
 def test_the_console_script_runs_a_swarm_an_env_flies_and_it_stops_on_sigterm(tmp_path):
     """The simulator in its own process (as vehicles are): MAVLinkSwarmEnv starts it up, flies
     a few steps and lands it; SIGTERM then stops it with exit code 0."""
@@ -212,6 +216,7 @@ def test_the_console_script_runs_a_swarm_an_env_flies_and_it_stops_on_sigterm(tm
     assert "2 vehicles" in out and "ports released" in out
 
 
+@pytest.mark.integration
 def test_importing_the_package_leaves_mavlink20_alone_and_opening_a_link_sets_it():
     """``MAVLINK20`` is set where a link is opened (``mavlink_wire.connect``), never on import."""
     script = (

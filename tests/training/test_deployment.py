@@ -23,6 +23,7 @@ def checkpoints(tiny_checkpoints):
     return tiny_checkpoints
 
 
+@pytest.mark.integration
 def test_a_dry_run_flies_the_policy_and_writes_log_score_and_plot(checkpoints, tmp_path):
     """A tiny trained policy, 200 steps (the mission outlasts the 10-step training episodes)."""
     score = deploy(checkpoints["cimorl"], tmp_path, dry_run=True, exchanges=1, steps=200)
@@ -48,6 +49,7 @@ def test_a_dry_run_flies_the_policy_and_writes_log_score_and_plot(checkpoints, t
     assert len(score["simulated_return"]) == 4  # closed loop: no tolerance (it may diverge)
 
 
+@pytest.mark.integration
 def test_several_teams_fly_with_given_weights(checkpoints, tmp_path):
     score = deploy(checkpoints["momappo"], tmp_path, dry_run=True, steps=5, weights=[0.5, 0.5])
     assert score["steps"] == 5 and score["exchanges_per_step"] is None
@@ -70,6 +72,7 @@ def test_bad_options_are_named(checkpoints, tmp_path):
         deploy(checkpoints["cimorl"], tmp_path, dry_run=True, arena={"scale": 0})
 
 
+@pytest.mark.integration
 def test_the_console_form_takes_dry_run_as_a_flag(checkpoints, tmp_path, monkeypatch, capsys):
     quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
     argv = [f"checkpoint={checkpoints['cimorl']}", f"out={tmp_path}", "steps=4", "--dry-run"]

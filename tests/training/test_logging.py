@@ -84,6 +84,7 @@ def _read_offline_run(root: Path) -> dict:
     return run
 
 
+@pytest.mark.integration
 def test_an_offline_wandb_run_is_filed_named_and_has_one_row_per_step(quiet_wandb, tmp_path):
     out = tmp_path / "run"
     cfg = make_cfg(
@@ -93,6 +94,7 @@ def test_an_offline_wandb_run_is_filed_named_and_has_one_row_per_step(quiet_wand
         "logger.name=lr-small",
         "logger.notes=read back",
         "logger.checkpoint_artifact=true",
+        "experiment.plots=true",
         *SMALL,
     )
     summary = train(cfg, out)

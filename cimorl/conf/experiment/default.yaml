@@ -17,6 +17,9 @@ device: cpu
 collector: sync
 collector_workers: 1
 progress: true
+# the run's figures (front.png, objectives.png, critic_front.png, learning_curves.png, and on
+# wandb at every evaluation); false skips them (sweeps, tests): metrics and checkpoint only
+plots: true
 # the final metric cimorl-train returns, what a sweep (hydra/sweeper=optuna) maximises:
 # expected_utility_conditioned | expected_utility | hypervolume (docs/training.md)
 objective: expected_utility_conditioned
