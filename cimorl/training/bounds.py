@@ -164,33 +164,29 @@ def compute_bounds(
     probe.set_seed(seed)
     policy = UniformRandomPolicy(probe.full_action_spec, seed=policy_seed)
     k = next(iter(probe.full_reward_spec.values(True, True))).shape[-1]
-    rollout = evaluate_fixed_weights(
-        lambda m: make_env(m, seed),
-        policy,
-        torch.full((copies, k), 1.0 / k),
-        max_steps,
-        seed,
-        episodes=episodes,
-        gamma=gamma,
-    )
-    low = rollout["returns"].double().mean(0).cpu().numpy()
-    low_d = rollout["returns_discounted"].double().mean(0).cpu().numpy()
-    script = scripted_policy(probe) if scripted else None
-    scripted_returns: dict[str, np.ndarray | None] = {"scripted": None, "scripted_discounted": None}
-    if script is not None:  # the weights are ignored: one copy per start is enough
-        run = evaluate_fixed_weights(
+
+    def returns(actor) -> tuple[np.ndarray, np.ndarray]:
+        """``actor``'s team returns ``[K]``, raw and discounted, from the evaluation's starts."""
+        out = evaluate_fixed_weights(
             lambda m: make_env(m, seed),
-            script,
-            torch.full((copies, k), 1.0 / k),
+            actor,
+            torch.full((copies, k), 1.0 / k),  # the same copies x episodes envs: the same starts
             max_steps,
             seed,
             episodes=episodes,
             gamma=gamma,
         )
-        scripted_returns = {
-            "scripted": run["returns"].double().mean(0).cpu().numpy(),
-            "scripted_discounted": run["returns_discounted"].double().mean(0).cpu().numpy(),
-        }
+        return tuple(
+            out[key].double().mean(0).cpu().numpy() for key in ("returns", "returns_discounted")
+        )
+
+    low, low_d = returns(policy)
+    script = scripted_policy(probe) if scripted else None
+    scripted_returns: dict[str, np.ndarray | None] = {"scripted": None, "scripted_discounted": None}
+    if script is not None:  # the script ignores the weights
+        scripted_returns = dict(
+            zip(("scripted", "scripted_discounted"), returns(script), strict=True)
+        )
     probe.set_seed(seed)
     high, source = _upper(probe, max_steps, episodes)
     sources = [source] * k
