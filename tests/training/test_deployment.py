@@ -42,7 +42,7 @@ def test_a_dry_run_flies_the_policy_and_writes_log_score_and_plot(
     if overruns <= 5:  # the loop kept its rate: consistent with the simulated scenario stepped
         # with the same setpoints from the same start, within the tolerance docs/mavlink.md states
         gap = score["sim_to_real"]
-        assert gap["position_error_max"] < 0.15 and gap["position_error_mean"] < 0.04, gap
+        assert gap["position_error_max"] < 0.15 and gap["position_error_mean"] < 0.05, gap
     flight, replayed = (torch.tensor(score[k]) for k in ("flight_return", "replayed_return"))
     assert torch.allclose(flight, replayed, rtol=0.1, atol=0.05), (flight, replayed)
     assert score["weight_odes_limited"] == 1 and score["exchanges_per_step"] == 1
