@@ -18,6 +18,8 @@ TINY = [
     "algo.num_eval_weights=16",
     "experiment.total_frames=40",
     "experiment.eval_weights=4",
+    # the final evaluation on the intermediate ones' starts: one evaluator, one set of bounds
+    "experiment.final_eval_episodes=2",
     "experiment.kmeans_clusters=4",
     "experiment.progress=false",
     "experiment.checkpoint_every=1",

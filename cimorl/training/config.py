@@ -64,6 +64,7 @@ class ExperimentConfig:
     eval_every: int = MISSING  # in collector iterations; 0 = only at start and end
     eval_weights: int = MISSING  # evaluation rollouts: the first points of w*
     eval_episodes: int = MISSING  # initial states per weight (every weight starts from the same)
+    final_eval_episodes: int = MISSING  # initial states per weight of the final evaluation only
     ref_point: list[float] | None = (
         None  # HV reference in normalised units; None: 0 (random policy)
     )

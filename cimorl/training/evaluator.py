@@ -2,7 +2,7 @@
 
 Two fronts per evaluation (Sec. VII), both measured on returns normalised per objective by the
 run's :class:`~cimorl.training.bounds.ReturnBounds` (0 = the uniform-random policy, 1 = the
-scenario's best):
+scenario's upper bound, which no policy reaches), measured on the evaluation's own starts:
 
 * the **rollout front**: rollouts (the policy's mean action by default, or seeded samples) with
   the weights fixed to each evaluation weight
@@ -15,6 +15,7 @@ scenario's best):
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import Any
 
@@ -30,7 +31,7 @@ from cimorl.training.rollouts import evaluate_fixed_weights, same_start
 
 __all__ = ["FRONT_RESOLUTION", "Evaluator"]
 
-#: critic values closer than this fraction of the random-to-best span count as one front point
+#: critic values closer than this fraction of the random-to-upper-bound span count as one point
 FRONT_RESOLUTION = 0.01
 
 
@@ -127,33 +128,63 @@ class Evaluator:
             values,
             self.kmeans_clusters,
             seed=self.cluster_seed,
-            resolution=FRONT_RESOLUTION * (high - low),  # 1 % of random-to-best, per objective
+            resolution=FRONT_RESOLUTION
+            * (high - low),  # 1 % of random-to-upper-bound, per objective
         )
+
+    def on_starts(self, episodes: int, bounds: ReturnBounds) -> Evaluator:
+        """This evaluator on ``episodes`` starts per weight, normalised by ``bounds`` of those starts.
+
+        The starts depend on the number of envs (``W * episodes``) and the seed, so ``bounds``
+        must come from :func:`~cimorl.training.bounds.compute_bounds` with the same ``episodes``
+        (and ``copies=W``).
+        """
+        other = copy.copy(self)
+        other.episodes, other.bounds = int(episodes), bounds
+        return other
 
     def evaluate(self, algorithm: Algorithm, *, iteration: int, frames: int) -> dict[str, Any]:
         """One evaluation.
 
         Returns:
-            ``frames``, ``iteration``, ``returns`` and ``returns_discounted`` ``[W, K]`` (raw),
-            ``normalised_returns`` ``[W, K]``, ``metrics`` (rollout front, undiscounted,
-            normalised), ``metrics_discounted`` (the rollout front in the critic's units) and,
-            for batched envs, ``critic_front`` (raw values) and ``critic_metrics``.
+            ``frames``, ``iteration``, ``episodes`` (starts per weight), ``returns`` and
+            ``returns_discounted`` ``[W, K]`` (raw), ``normalised_returns`` ``[W, K]``,
+            ``metrics`` (rollout front, undiscounted, normalised), ``metrics_discounted`` (the
+            rollout front in the critic's units) and, for batched envs, ``critic_front`` (raw
+            values) and ``critic_metrics``.
         """
         with torch.no_grad():
             rollout = algorithm.evaluation_rollout(self.rollout, self.weights, score=self._score)
+        result = self._result(rollout, iteration=iteration, frames=frames)
+        critic = self.critic_front(algorithm)
+        if critic is not None:
+            result["critic_front"] = critic.tolist()
+            result["critic_metrics"] = self.metrics(critic, discounted=True)
+        return result
+
+    def evaluate_module(self, policy: Callable) -> dict[str, Any]:
+        """One evaluation of a policy module that is no algorithm (a scripted controller).
+
+        ``policy`` acts from the fixed weights (or ignores them); there is no critic front.
+        Returns :meth:`evaluate`'s entries at iteration and frames 0, without the critic's.
+        """
+        with torch.no_grad():
+            rollout = self.rollout(policy, self.weights)
+        return self._result(rollout, iteration=0, frames=0)
+
+    def _result(
+        self, rollout: dict[str, torch.Tensor], *, iteration: int, frames: int
+    ) -> dict[str, Any]:
+        """The rollouts' returns and their metrics, raw and normalised."""
         returns = rollout["returns"].double().cpu().numpy()
         discounted = rollout["returns_discounted"].double().cpu().numpy()
-        result = {
+        return {
             "frames": frames,
             "iteration": iteration,
+            "episodes": self.episodes,
             "returns": returns.tolist(),
             "returns_discounted": discounted.tolist(),
             "normalised_returns": self.bounds.normalise(returns).tolist(),
             "metrics": self.metrics(returns),
             "metrics_discounted": self.metrics(discounted, discounted=True),
         }
-        critic = self.critic_front(algorithm)
-        if critic is not None:
-            result["critic_front"] = critic.tolist()
-            result["critic_metrics"] = self.metrics(critic, discounted=True)
-        return result

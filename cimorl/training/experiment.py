@@ -140,19 +140,12 @@ class Experiment:
                 f"experiment.ref_point has {len(x.ref_point)} entries, the env {k} objectives"
             )
         self.names = objective_names(self.base_env, k)
-        if self.resume_state is not None:
-            bounds = ReturnBounds.from_dict(self.resume_state["run"]["bounds"])
+        self._gamma = algo_cfg.gamma
+        run = self.resume_state["run"] if self.resume_state is not None else {}
+        if "bounds" in run:
+            bounds = ReturnBounds.from_dict(run["bounds"])
         else:  # fixed seeds and the policy's own generator: nothing drawn from the global RNG
-            bounds = compute_bounds(
-                self.make_env,
-                max_steps=e.max_steps,
-                seed=x.eval_seed,
-                episodes=x.eval_episodes,
-                gamma=algo_cfg.gamma,
-                copies=x.eval_weights,
-            )
-        (self.out / "bounds.json").write_text(json.dumps(bounds.to_dict(), indent=2))
-        (self.out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+            bounds = self._bounds(x.eval_episodes)
         self.evaluator = Evaluator(
             self.make_env,
             self.algorithm.archive.weights[: x.eval_weights].clone(),  # [W, K] of w*
@@ -167,6 +160,26 @@ class Experiment:
             cluster_seed=cfg.seed,
             actions=x.eval_actions,
         )
+        #: the final evaluation (and the initial policy's on the same starts): its own number of
+        #: starts and the bounds measured on them; the evaluator itself when the starts coincide
+        self.final_evaluator = self.evaluator
+        if x.final_eval_episodes != x.eval_episodes:
+            final_bounds = (
+                ReturnBounds.from_dict(run["final_bounds"])
+                if run.get("final_eval_episodes") == x.final_eval_episodes
+                else self._bounds(x.final_eval_episodes)
+            )
+            self.final_evaluator = self.evaluator.on_starts(x.final_eval_episodes, final_bounds)
+        #: ``initial`` (before any update) and ``final`` evaluations on the final evaluation's
+        #: starts, when they are not the first and last of ``state.evaluations``
+        self.final_evaluations: dict[str, Any] = {}
+        if self.final_evaluator is not self.evaluator and self.resume_state is not None:
+            self.final_evaluations = self._restored_final_evaluations(run)
+        (self.out / "bounds.json").write_text(json.dumps(bounds.to_dict(), indent=2))
+        (self.out / "final_bounds.json").write_text(
+            json.dumps(self.final_evaluator.bounds.to_dict(), indent=2)
+        )
+        (self.out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         self.state = LoopState()
         exp_name = f"{cfg.algo.name}_{e.name}_seed{cfg.seed}"
         if self.resume_state is not None:  # the restored series is replayed, not appended to
@@ -193,6 +206,33 @@ class Experiment:
             self.levels["scripted"] = bounds.scripted.tolist()
         if self.resume_state is not None:
             self._restore(self.resume_state)
+
+    def _bounds(self, episodes: int) -> ReturnBounds:
+        """The bounds measured on the starts of an evaluation with ``episodes`` starts per weight."""
+        x = self.cfg.experiment
+        return compute_bounds(
+            self.make_env,
+            max_steps=self.cfg.env.max_steps,
+            seed=x.eval_seed,
+            episodes=episodes,
+            gamma=self._gamma,
+            copies=x.eval_weights,  # W x episodes envs: the evaluation's very starts
+        )
+
+    def _restored_final_evaluations(self, run: dict[str, Any]) -> dict[str, Any]:
+        """The checkpoint's evaluations on the final starts; refused if they are on other starts."""
+        x = self.cfg.experiment
+        saved = run.get("final_evaluations") or {}
+        initial = saved.get("initial")
+        if initial is None or initial.get("episodes") != x.final_eval_episodes:
+            before = x.eval_episodes if initial is None else initial.get("episodes")
+            raise ConfigError(
+                f"checkpoint {x.resume!r} evaluated its initial policy on {before} starts per "
+                f"weight, experiment.final_eval_episodes is {x.final_eval_episodes}: the initial "
+                "policy is gone, so resume with "
+                f"experiment.final_eval_episodes={before}"
+            )
+        return dict(saved)
 
     # ------------------------------------------------------------------ checkpoints
     @property
@@ -228,7 +268,13 @@ class Experiment:
 
     def save_checkpoint(self, path: Path | None = None) -> Path:
         """Everything needed to resume exactly (written to a temporary file, then renamed)."""
-        run = {**self.state.state_dict(), "bounds": self.evaluator.bounds.to_dict()}
+        run = {
+            **self.state.state_dict(),
+            "bounds": self.evaluator.bounds.to_dict(),
+            "final_bounds": self.final_evaluator.bounds.to_dict(),
+            "final_eval_episodes": self.final_evaluator.episodes,
+            "final_evaluations": self.final_evaluations,
+        }
         return save_checkpoint(
             path or self.out / "checkpoint.pt",
             {
@@ -247,9 +293,9 @@ class Experiment:
             self.algorithm, iteration=self.state.iteration, frames=self.state.frames
         )
 
-    def _rollout_metrics(self, evaluation: dict[str, Any]) -> dict[str, Any]:
+    def _rollout_metrics(self, evaluation: dict[str, Any], evaluator: Evaluator) -> dict[str, Any]:
         """The metrics of an evaluation's rollouts, the conditioned policy's EU included."""
-        metrics = self.evaluator.metrics(np.asarray(evaluation["returns"]))
+        metrics = evaluator.metrics(np.asarray(evaluation["returns"]))
         metrics["expected_utility_conditioned"] = self._conditioned(evaluation)
         return metrics
 
@@ -308,6 +354,11 @@ class Experiment:
         if not self.state.evaluations:
             self.state.evaluations.append(self.evaluate())
             self._evaluated(self.state.evaluations[-1])
+        if self.final_evaluator is not self.evaluator and "initial" not in self.final_evaluations:
+            # the policy before any update, on the final evaluation's starts (kept for the end)
+            self.final_evaluations["initial"] = self.final_evaluator.evaluate(
+                self.algorithm, iteration=self.state.iteration, frames=self.state.frames
+            )
         remaining = (self.total_iterations - self.state.iteration) * self.algorithm.frames_per_batch
         if remaining <= 0:
             return self.finish()
@@ -379,8 +430,15 @@ class Experiment:
         if progress is not None:
             progress(state)
             progress.close()
-        first, last = state.evaluations[0], state.evaluations[-1]
-        initial, final = self._rollout_metrics(first), self._rollout_metrics(last)
+        ev = self.final_evaluator
+        if ev is self.evaluator:  # the same starts: the first and last evaluations are the ends
+            first, last = state.evaluations[0], state.evaluations[-1]
+        else:
+            first = self.final_evaluations["initial"]
+            last = ev.evaluate(self.algorithm, iteration=state.iteration, frames=state.frames)
+            self.final_evaluations["final"] = last
+        last["metrics"].setdefault("expected_utility_conditioned", self._conditioned(last))
+        initial, final = self._rollout_metrics(first, ev), self._rollout_metrics(last, ev)
         cfg = self.cfg
         summary = {
             "algo": cfg.algo.name,
@@ -390,9 +448,10 @@ class Experiment:
             "iterations": state.iteration,
             "initial": {k: initial[k] for k in SUMMARY_METRICS},
             "final": {k: final[k] for k in SUMMARY_METRICS},
-            "ref_point": self.evaluator.ref_point.tolist(),
+            "final_eval_episodes": ev.episodes,  # starts per weight of initial, final, bounds
+            "ref_point": ev.ref_point.tolist(),
             "units": initial["units"],
-            "bounds": self.evaluator.bounds.to_dict(),
+            "bounds": ev.bounds.to_dict(),
             "objectives": list(self.names),
             "weights": self.evaluator.weights.tolist(),  # [W, K]: the evaluation weights
         }
@@ -401,11 +460,19 @@ class Experiment:
             summary["vs_scripted"] = scripted
         config = OmegaConf.to_container(cfg, resolve=True)
         write_metrics(
-            self.out, summary=summary, initial=initial, final=final, state=state, config=config
+            self.out,
+            summary=summary,
+            initial=initial,
+            final=final,
+            state=state,
+            config=config,
+            final_evaluations={"initial": first, "final": last},
         )
         write_csv(self.out / "metrics.csv", state.history)
         if cfg.experiment.plots:
-            files = plot_run(self.out, state, self.names, self.evaluator, self._title)
+            files = plot_run(
+                self.out, state, self.names, self.evaluator, self._title, final=(ev, first, last)
+            )
             log_images(self.logger, {f"plots/{k}": p for k, p in files.items()}, state.frames)
         log_summary(
             self.logger,
@@ -420,8 +487,10 @@ class Experiment:
             log_artifact(self.logger, path, f"checkpoint-{cfg.algo.name}-{cfg.env.name}-{cfg.seed}")
         close_logger(self.logger)
         log.info(
-            "done: %d frames; expected utility %.4g -> %.4g, hypervolume %.4g -> %.4g",
+            "done: %d frames; on %d starts per weight: expected utility %.4g -> %.4g, "
+            "hypervolume %.4g -> %.4g",
             state.frames,
+            ev.episodes,
             summary["initial"]["expected_utility"],
             summary["final"]["expected_utility"],
             summary["initial"]["hypervolume"],
@@ -444,17 +513,19 @@ class Experiment:
         self, evaluation: dict[str, Any], metrics: dict[str, Any]
     ) -> dict[str, Any] | None:
         """The final evaluation against the scripted controller (``None``: the scenario has none)."""
-        bounds = self.evaluator.bounds
+        ev = self.final_evaluator  # the scripted level measured on the final evaluation's starts
+        bounds = ev.bounds
         if bounds.scripted is None:
             return None
         out = scripted_comparison(
             evaluation["normalised_returns"],
-            self.evaluator.weights.cpu().numpy(),
+            ev.weights.cpu().numpy(),
             bounds.scripted_normalised(),
-            self.evaluator.rho,
+            ev.rho,
             metrics,
         )
-        out["scripted_hypervolume"] = self.evaluator.metrics(bounds.scripted[None])["hypervolume"]
+        out["scripted_hypervolume"] = ev.metrics(bounds.scripted[None])["hypervolume"]
+        out["episodes"] = ev.episodes
         return out
 
 

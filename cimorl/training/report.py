@@ -124,12 +124,19 @@ def write_metrics(
     final: dict[str, Any],
     state: LoopState,
     config: dict[str, Any],
+    final_evaluations: dict[str, Any] | None = None,
 ) -> Path:
-    """``metrics.json``: the summary, initial and final metrics, every evaluation, the config."""
+    """``metrics.json``: the summary, initial and final metrics, every evaluation, the config.
+
+    ``final_evaluations`` (``initial``, ``final``): the two evaluations the summary compares, on
+    the final evaluation's starts (``experiment.final_eval_episodes`` per weight); ``evaluations``
+    are those of the curves, on ``experiment.eval_episodes`` starts.
+    """
     payload = {
         "summary": summary,
         "initial_metrics": initial,
         "final_metrics": final,
+        "final_evaluations": final_evaluations or {},
         "evaluations": state.evaluations,
         "config": config,
     }
@@ -139,22 +146,33 @@ def write_metrics(
 
 
 def plot_progress(
-    out: Path, state: LoopState, names: list[str], evaluator: Any, title: str
+    out: Path,
+    state: LoopState,
+    names: list[str],
+    evaluator: Any,
+    title: str,
+    final: tuple[Any, dict[str, Any], dict[str, Any]] | None = None,
 ) -> dict[str, Path]:
     """The figures of the evaluations so far (drawn again at every evaluation).
 
     * ``front.png``: the rollout fronts (undiscounted, normalised) of the first and the last
-      evaluation;
+      evaluation, or of ``final`` = ``(evaluator, initial, final)``: the final evaluation's
+      (its own starts and bounds);
     * ``objectives.png``: per objective, the normalised return against the frames.
     """
     from cimorl.plots import plot_front, plot_objective_curves
 
-    bounds = evaluator.bounds
-    first, last = state.evaluations[0], state.evaluations[-1]
+    ends, first, last = final or (evaluator, state.evaluations[0], state.evaluations[-1])
+    starts = f"{ends.episodes} starts per weight"
     fronts = {
-        "initial (rollouts)": bounds.normalise(front_from_returns(np.asarray(first["returns"]))),
-        "final (rollouts)": bounds.normalise(front_from_returns(np.asarray(last["returns"]))),
+        f"initial (rollouts, {starts})": ends.bounds.normalise(
+            front_from_returns(np.asarray(first["returns"]))
+        ),
+        f"final (rollouts, {starts})": ends.bounds.normalise(
+            front_from_returns(np.asarray(last["returns"]))
+        ),
     }
+    bounds = evaluator.bounds
     front = plot_front(
         fronts, out / "front.png", objective_names=names, title=f"{title}: normalised returns"
     )
@@ -171,11 +189,16 @@ def plot_progress(
 
 
 def plot_run(
-    out: Path, state: LoopState, names: list[str], evaluator: Any, title: str
+    out: Path,
+    state: LoopState,
+    names: list[str],
+    evaluator: Any,
+    title: str,
+    final: tuple[Any, dict[str, Any], dict[str, Any]] | None = None,
 ) -> dict[str, Path]:
-    """The run's figures, every front on the normalised scale (0 random policy, 1 best).
+    """The run's figures, every front on the normalised scale (0 random policy, 1 upper bound).
 
-    :func:`plot_progress`'s ``front.png`` and ``objectives.png``, and
+    :func:`plot_progress`'s ``front.png`` (of ``final`` where given) and ``objectives.png``, and
 
     * ``critic_front.png``: the paper's critic front (discounted values over ``w*``, k-means)
       beside the last rollouts' discounted returns: one unit, one axis;
@@ -183,9 +206,9 @@ def plot_run(
     """
     from cimorl.plots import plot_front, plot_learning_curves
 
-    bounds = evaluator.bounds
-    last = state.evaluations[-1]
-    files = plot_progress(out, state, names, evaluator, title)
+    files = plot_progress(out, state, names, evaluator, title, final)
+    ends, _, last = final or (evaluator, None, state.evaluations[-1])
+    bounds = ends.bounds
     if "critic_front" in last:
         discounted = {
             "final rollouts, discounted": bounds.normalise(

@@ -136,6 +136,7 @@ def validate_train_config(cfg: DictConfig) -> Any:
         ("eval_every", 0),
         ("eval_weights", 1),
         ("eval_episodes", 1),
+        ("final_eval_episodes", 1),
         ("kmeans_clusters", 1),
         ("checkpoint_every", 0),
         ("collector_workers", 1),

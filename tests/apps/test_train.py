@@ -15,7 +15,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from cimorl.errors import ConfigError
-from cimorl.training import Experiment, make_env_factory, train
+from cimorl.training import Experiment, compute_bounds, make_env_factory, train
 
 CONF = Path(__file__).resolve().parents[2] / "cimorl" / "conf"
 #: every algorithm option (a new YAML in conf/algo is covered without editing this file)
@@ -37,12 +37,19 @@ def check_run(out: Path, summary: dict) -> None:
     for part in ("initial", "final"):
         for key in ("hypervolume", "expected_utility"):
             assert math.isfinite(data["summary"][part][key])
-    bounds = data["summary"]["bounds"]  # the metrics state their normalisation
-    assert bounds == json.loads((out / "bounds.json").read_text())
+    final_bounds = data["summary"]["bounds"]  # the metrics state their normalisation
+    assert final_bounds == json.loads((out / "final_bounds.json").read_text())
+    bounds = json.loads((out / "bounds.json").read_text())  # the curves' (their own starts)
     k = len(bounds["low"])
     assert all(h > lo for h, lo in zip(bounds["high"], bounds["low"], strict=True))
     last = data["evaluations"][-1]
     assert last["metrics"]["normalisation"] == {"low": bounds["low"], "high": bounds["high"]}
+    final = data["final_evaluations"]["final"]
+    assert final["metrics"]["normalisation"] == {
+        "low": final_bounds["low"],
+        "high": final_bounds["high"],
+    }
+    assert final["episodes"] == data["summary"]["final_eval_episodes"]
     assert len(last["returns"][0]) == len(last["normalised_returns"][0]) == k
     assert summary["frames"] == 40
     assert all(math.isfinite(v) for row in data["evaluations"] for r in row["returns"] for v in r)
@@ -117,7 +124,12 @@ def _rows(run: Path) -> list[dict[str, str]]:
 @pytest.mark.integration
 @pytest.mark.parametrize("algo", ["cimorl", "momix"])  # on-policy, and off-policy with a replay
 def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(algo, tmp_path):
-    budget = ["experiment.total_frames=60", "experiment.eval_every=1", f"algo={algo}"]
+    budget = [
+        "experiment.total_frames=60",
+        "experiment.eval_every=1",
+        "experiment.final_eval_episodes=3",  # the initial policy's final-starts evaluation resumes
+        f"algo={algo}",
+    ]
     full = tmp_path / "full"
     train(make_cfg(*budget), full)
     part = tmp_path / "part"
@@ -128,11 +140,47 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(algo, tmp_path):
     b = json.loads((resumed / "metrics.json").read_text())
     assert [e["returns"] for e in a["evaluations"]] == [e["returns"] for e in b["evaluations"]]
     assert a["summary"]["final"] == b["summary"]["final"]
+    assert a["final_evaluations"] == b["final_evaluations"]
     assert _rows(full) == _rows(resumed)
     # evaluating during training does not change the training itself
     quiet = tmp_path / "quiet"
     train(make_cfg("experiment.total_frames=60", "experiment.eval_every=0", f"algo={algo}"), quiet)
     assert _rows(quiet) == _rows(full)
+
+
+def test_the_final_evaluation_compares_initial_and_final_policies_on_its_own_starts(tmp_path):
+    cfg = make_cfg(
+        "experiment.total_frames=20",
+        "experiment.final_eval_episodes=3",
+        "env.options.n_agents=3",
+        "env.options.n_consumers=2",
+    )
+    summary = train(cfg, tmp_path)
+    data = json.loads((tmp_path / "metrics.json").read_text())
+    initial, final = data["final_evaluations"]["initial"], data["final_evaluations"]["final"]
+    assert (initial["episodes"], final["episodes"], summary["final_eval_episodes"]) == (3, 3, 3)
+    assert (initial["iteration"], final["iteration"]) == (0, 1)
+    assert {e["episodes"] for e in data["evaluations"]} == {2}  # the curves keep theirs
+    # the summary's numbers are those of the two final-starts evaluations
+    for part, ev in (("initial", initial), ("final", final)):
+        assert summary[part]["hypervolume"] == ev["metrics"]["hypervolume"]
+    # its bounds are measured on its starts: W weights x 3 starts, the evaluation's envs
+    x = cfg.experiment
+    expected = compute_bounds(
+        make_env_factory(cfg.env),
+        max_steps=cfg.env.max_steps,
+        seed=x.eval_seed,
+        episodes=3,
+        gamma=cfg.algo.gamma,
+        copies=x.eval_weights,
+    )
+    assert summary["bounds"] == json.loads(json.dumps(expected.to_dict()))
+    curves = json.loads((tmp_path / "bounds.json").read_text())
+    assert curves != summary["bounds"]  # other starts, other random and scripted levels
+    assert summary["vs_scripted"]["episodes"] == 3
+    np.testing.assert_allclose(
+        summary["vs_scripted"]["scripted_normalised"], expected.scripted_normalised()
+    )
 
 
 def test_checkpoint_from_another_config_is_refused(tmp_path):

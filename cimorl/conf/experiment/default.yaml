@@ -4,7 +4,10 @@ defaults:
 total_frames: 40000
 eval_every: 5
 eval_weights: 32
-eval_episodes: 2
+eval_episodes: 2   # initial states per weight of the evaluations during training (the curves)
+# initial states per weight of the final evaluation, the initial policy's (before any update)
+# and the final policy's, with the bounds measured on the same starts: the summary's numbers
+final_eval_episodes: 16
 eval_seed: 12345
 # mean: act with each Gaussian's mean (deterministic); sample: draw actions as in training, from
 # a generator seeded with eval_seed (reproducible, the training RNG untouched): docs/training.md
