@@ -1,9 +1,11 @@
 """``cimorl-eval``: evaluate a ``cimorl-train`` checkpoint (``python -m cimorl.apps.evaluate``).
 
-Run ``cimorl-eval checkpoint=outputs/.../checkpoint.pt``. Options: ``out=DIR`` (default
-``outputs/eval/<date>/<time>``), ``eval_weights=N`` (the first N weights of w*), ``seed=S`` (env
-seed of the evaluation), ``device=cpu`` and ``ref_point=[...]`` (hypervolume reference point, in
-the normalised units: 0 is the random policy). The output dir gets ``metrics.json``,
+Run ``cimorl-eval checkpoint=outputs/.../checkpoint.pt``, or ``cimorl-eval policy=scripted
+env=resource`` for the scenario's scripted controller (no checkpoint; ``env.options...`` as
+``cimorl-train`` takes them). Options: ``out=DIR`` (default ``outputs/eval/<date>/<time>``),
+``eval_weights=N`` (the first N weights of w*), ``episodes=E`` (starts per weight), ``seed=S``
+(env seed of the evaluation), ``device=cpu`` and ``ref_point=[...]`` (hypervolume reference
+point, in the normalised units: 0 is the random policy). The output dir gets ``metrics.json``,
 ``front.png``, ``critic_front.png``, ``normalised_returns.png``, ``trajectories.png`` and
 ``weights.png``
 (``docs/evaluation.md``); ``team_sizes=[5,10,20]`` also runs the policy with those agents per team
@@ -14,7 +16,9 @@ from __future__ import annotations
 
 import logging
 import sys
+from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -22,7 +26,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from cimorl.apps._errors import EXIT_CONFIG, creatable_run_dir, one_paragraph_errors
 from cimorl.apps.config import register_configs
-from cimorl.training import evaluate_checkpoint, evaluate_team_sizes
+from cimorl.errors import ConfigError
+from cimorl.training import evaluate_checkpoint, evaluate_scripted, evaluate_team_sizes
 
 __all__ = ["main"]
 
@@ -33,10 +38,27 @@ log = logging.getLogger(__name__)
 def _app(cfg: DictConfig) -> None:
     out = Path(HydraConfig.get().runtime.output_dir)
     with one_paragraph_errors(log, "cimorl-eval"):
+        if cfg.policy == "scripted":
+            r = _scripted(cfg, out)
+            print(
+                "\n".join(
+                    [
+                        f"cimorl-eval scripted controller ({r['controller']}) on {r['env']} "
+                        f"({len(r['returns'])} weights x {r['eval_episodes']} starts, seed "
+                        f"{r['eval_seed']})",
+                        f"  rollouts: {headline(r['rollouts'])}",
+                        f"  {r['note']}",
+                        f"  outputs in {out}",
+                    ]
+                )
+            )
+            return
+        _check_checkpoint_options(cfg)
         overrides = {
             name: cfg[key]
             for key, name in (
                 ("eval_weights", "eval_weights"),
+                ("episodes", "eval_episodes"),
                 ("seed", "eval_seed"),
                 ("actions", "eval_actions"),
             )
@@ -58,7 +80,8 @@ def _app(cfg: DictConfig) -> None:
             )
     lines = [
         f"cimorl-eval {r['algo']} on {r['env']} ({r['frames']} frames, "
-        f"{len(r['returns'])} weights, seed {r['eval_seed']}, {r['eval_actions']} actions)"
+        f"{len(r['returns'])} weights x {r['eval_episodes']} starts, seed {r['eval_seed']}, "
+        f"{r['eval_actions']} actions; bounds {r['bounds_source']})"
     ]
     for part in ("rollouts", "critic"):
         if r[part] is not None:
@@ -80,6 +103,72 @@ def _app(cfg: DictConfig) -> None:
     print("\n".join([*lines, f"  outputs in {out}"]))
 
 
+#: what ``cimorl-eval policy=...`` accepts
+POLICIES = ("checkpoint", "scripted")
+
+
+def _check_checkpoint_options(cfg: DictConfig) -> None:
+    """``policy=checkpoint`` needs a checkpoint and takes no env (the checkpoint brings its own)."""
+    if cfg.policy not in POLICIES:
+        raise ConfigError(f"policy must be one of {list(POLICIES)}, got {cfg.policy!r}")
+    if cfg.checkpoint is None:
+        raise ConfigError(
+            "cimorl-eval needs checkpoint=PATH (a cimorl-train checkpoint.pt), or policy=scripted "
+            "env=... for the scenario's scripted controller"
+        )
+    given = [o for o in HydraConfig.get().overrides.task if o.split("=")[0].lstrip("+~") == "env"]
+    given += [o for o in HydraConfig.get().overrides.task if o.startswith(("env.", "+env."))]
+    if given or cfg.weights_seed is not None:
+        raise ConfigError(
+            f"{(given or ['weights_seed'])[0]!r} is for policy=scripted: a checkpoint brings its "
+            "own env and weights"
+        )
+
+
+def _training_defaults() -> dict[str, Any]:
+    """cimorl-train's defaults of what a scripted evaluation needs (``conf/experiment``, ``algo``)."""
+    conf = resources.files("cimorl.conf")
+    x = OmegaConf.load(conf.joinpath("experiment", "default.yaml"))
+    a = OmegaConf.load(conf.joinpath("algo", "_base", "ppo.yaml"))
+    return {
+        "eval_weights": x.eval_weights,
+        "episodes": x.final_eval_episodes,
+        "seed": x.eval_seed,
+        "weights_seed": x.weights_seed,
+        "num_eval_weights": a.num_eval_weights,
+        "gamma": a.gamma,
+        "rho": a.rho,
+        "device": x.device,
+    }
+
+
+def _scripted(cfg: DictConfig, out: Path) -> dict[str, Any]:
+    """``policy=scripted``: the scripted controller of ``cfg.env`` (no checkpoint)."""
+    refused = [k for k in ("checkpoint", "team_sizes", "actions") if cfg[k] is not None]
+    if refused:
+        raise ConfigError(
+            f"{refused[0]}= does not apply to policy=scripted (the scenario's scripted controller "
+            "is deterministic and needs no checkpoint)"
+        )
+    d = _training_defaults()
+    given = {k: cfg[k] for k in ("eval_weights", "episodes", "seed", "weights_seed", "device")}
+    d.update({k: v for k, v in given.items() if v is not None})
+    ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
+    return evaluate_scripted(
+        OmegaConf.to_container(cfg.env, resolve=True),
+        out,
+        eval_weights=int(d["eval_weights"]),
+        episodes=int(d["episodes"]),
+        seed=int(d["seed"]),
+        weights_seed=int(d["weights_seed"]),
+        num_eval_weights=int(d["num_eval_weights"]),
+        gamma=float(d["gamma"]),
+        rho=float(d["rho"]),
+        ref_point=ref,
+        device=str(d["device"]),
+    )
+
+
 def headline(m: dict) -> str:
     """One front's metrics in words: a one-point front or a zero volume says what it means."""
     text = f"expected utility {m['expected_utility']:.4g}, "
@@ -95,7 +184,7 @@ def headline(m: dict) -> str:
 
 
 def main() -> None:
-    """Console entry: ``cimorl-eval checkpoint=PATH [out=DIR] [eval_weights=N] [seed=S]``."""
+    """Console entry: ``cimorl-eval checkpoint=PATH | policy=scripted env=NAME [out=DIR] ...``."""
     register_configs()
     problem = creatable_run_dir("eval", sys.argv[1:])
     if problem is not None:

@@ -4,7 +4,7 @@
 * :class:`Trainer`: collection -> ``algorithm.update`` -> hooks (on- and off-policy alike);
 * :class:`Evaluator`, :func:`evaluate_fixed_weights`: the paper's evaluation protocol;
 * :func:`load_policy`, :func:`load_checkpoint`, :func:`save_checkpoint`;
-* :func:`evaluate_checkpoint`: what ``cimorl-eval`` runs.
+* :func:`evaluate_checkpoint`, :func:`evaluate_scripted`: what ``cimorl-eval`` runs.
 
 Nothing here imports Hydra: the entry points in :mod:`cimorl.apps` compose the configs.
 """
@@ -14,7 +14,7 @@ from __future__ import annotations
 from cimorl.errors import ConfigError
 from cimorl.training.bounds import ReturnBounds, compute_bounds
 from cimorl.training.checkpoint import load_checkpoint, load_policy, save_checkpoint
-from cimorl.training.checkpoint_eval import FILES, evaluate_checkpoint
+from cimorl.training.checkpoint_eval import FILES, evaluate_checkpoint, evaluate_scripted
 from cimorl.training.collectors import EnvMaker, make_collector
 from cimorl.training.config import (
     DeployConfig,
@@ -65,6 +65,7 @@ __all__ = [
     "compute_bounds",
     "evaluate_checkpoint",
     "evaluate_fixed_weights",
+    "evaluate_scripted",
     "evaluate_team_sizes",
     "load_checkpoint",
     "load_policy",

@@ -1,7 +1,10 @@
-"""Evaluating a checkpoint (what ``cimorl-eval`` runs): metrics JSON and four plots.
+"""Evaluating a checkpoint or a scripted controller (what ``cimorl-eval`` runs): metrics and plots.
 
 The checkpoint's algorithm is rebuilt with :func:`~cimorl.training.checkpoint.load_policy` (no
-trainer, logger or collector) and evaluated with the run's own :class:`Evaluator` settings.
+trainer, logger or collector) and evaluated with the run's own :class:`Evaluator` settings, on
+the final evaluation's starts by default. :func:`evaluate_scripted` evaluates a scenario's
+scripted controller (:meth:`Scenario.scripted_policy`) the same way, with no checkpoint. Both
+normalise with bounds measured on the evaluation's own starts.
 """
 
 from __future__ import annotations
@@ -18,17 +21,17 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.envs import Compose, TransformedEnv
 
 from cimorl._utils import scenario_of
-from cimorl.algorithms import Algorithm
 from cimorl.errors import ConfigError
 from cimorl.metrics import front_from_returns
-from cimorl.training.bounds import ReturnBounds
+from cimorl.objectives import uniform_simplex
+from cimorl.training.bounds import ReturnBounds, compute_bounds, scripted_policy
 from cimorl.training.checkpoint import load_checkpoint, load_policy
 from cimorl.training.envs import EnvFactory, make_env_factory
 from cimorl.training.evaluator import Evaluator
 from cimorl.training.report import conditioned_utility, objective_names, to_jsonable
 from cimorl.training.validation import validate_device, validate_ref_point
 
-__all__ = ["FILES", "evaluate_checkpoint"]
+__all__ = ["FILES", "evaluate_checkpoint", "evaluate_scripted", "evaluation_weights"]
 
 #: the files written into the output dir, by what they show
 FILES = {
@@ -48,6 +51,43 @@ OVERRIDABLE = (
     "kmeans_clusters",
     "device",
 )
+#: what a scripted controller's one-point front means, written beside its metrics
+SCRIPTED_NOTE = (
+    "the scripted controller ignores the objective weights: every weight gets the same returns, "
+    "so its front is one point (the front's and the conditioned expected utility coincide)"
+)
+
+
+def evaluation_weights(num_objectives: int, count: int, *, seed: int = 0, size: int = 500):
+    """``[count, K]``: the first points of ``w*`` as a training run draws it.
+
+    ``w*`` is ``size`` points uniform on the simplex from ``torch.Generator().manual_seed(seed)``
+    (a run's ``algo.num_eval_weights`` and ``experiment.weights_seed``), so a scripted
+    evaluation uses the weights of a run with those settings.
+    """
+    if not 1 <= count <= size:
+        raise ConfigError(f"eval_weights ({count}) must lie in 1..{size} (the first points of w*)")
+    gen = torch.Generator().manual_seed(seed)
+    return uniform_simplex(size, num_objectives, gen)[:count].clone()
+
+
+def _run_bounds(
+    state: dict[str, Any], saved: Any, seed: int, weights: int, episodes: int
+) -> ReturnBounds | None:
+    """The checkpoint's bounds measured on these starts, if it has them (else ``None``).
+
+    A run measures its bounds on ``eval_seed`` with ``W x episodes`` envs: the curves' on
+    ``eval_episodes``, the final evaluation's on ``final_eval_episodes`` (older checkpoints: the
+    former only).
+    """
+    x, run = saved.experiment, state["run"]
+    if (seed, weights) != (x.eval_seed, x.eval_weights):
+        return None
+    if "final_bounds" in run and episodes == run.get("final_eval_episodes"):
+        return ReturnBounds.from_dict(run["final_bounds"])
+    if episodes == x.eval_episodes:
+        return ReturnBounds.from_dict(run["bounds"])
+    return None
 
 
 def _stability(algorithm: Any, make_env: Any, cfg: Any) -> dict[str, Any]:
@@ -82,11 +122,14 @@ def evaluate_checkpoint(
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; write ``metrics.json`` and the plots of :data:`FILES` to ``out_dir``.
 
-    The paper's protocol, with the run's own normalisation bounds (``bounds.json``: 0 is the
-    uniform-random policy, 1 the scenario's best), so the figures compare with the run's
-    ``metrics.json``: one deterministic episode per evaluation weight ``w*`` with the weights
-    fixed (the rollout front, undiscounted), and the critic's front ``V_φ`` over all of ``w*``
-    pruned by k-means (discounted, normalised with the discounted bounds). The trajectory and
+    The paper's protocol, on the starts of the run's final evaluation
+    (``experiment.final_eval_episodes`` per weight) with the run's bounds of those starts
+    (``final_bounds.json``: 0 is the uniform-random policy, 1 the scenario's upper bound), so the
+    figures compare with the run's ``metrics.json`` summary; other starts (``eval_seed``,
+    ``eval_weights``, ``eval_episodes``) get bounds measured on them. Deterministic episodes
+    per evaluation weight ``w*`` with the weights fixed (the rollout front, undiscounted), and
+    the critic's front ``V_φ`` over all of ``w*`` pruned by k-means (discounted, normalised with
+    the discounted bounds). The trajectory and
     weight plots come from one more episode (one env, seeded), acted by the algorithm's own
     policy: CIMORL's weight predictor chooses the weights, MOMAPPO draws them from its fixed set.
 
@@ -96,13 +139,13 @@ def evaluate_checkpoint(
         ref_point: ``[K]`` hypervolume reference point in normalised units (default 0: the
             random policy).
         **overrides: ``experiment.*`` fields of the run's config (:data:`OVERRIDABLE`), e.g.
-            ``eval_weights=64``, ``eval_seed=3``, ``device="cpu"``. Another ``eval_seed`` keeps
-            the run's bounds (they were measured from the run's starts).
+            ``eval_weights=64``, ``eval_seed=3``, ``eval_episodes=4``, ``device="cpu"``.
 
     Returns:
-        What ``metrics.json`` holds: ``checkpoint, algo, env, seed, frames, iterations,
-        eval_seed, eval_actions, objectives [K], weights [W, K], returns [W, K] (raw),
-        returns_discounted, bounds`` (the normalisation), ``rollouts`` and ``critic`` (the
+        What ``metrics.json`` holds: ``checkpoint, algo, env, seed, frames, iterations, policy,
+        eval_seed, eval_episodes, eval_actions, objectives [K], weights [W, K], returns [W, K]
+        (raw), returns_discounted, bounds`` (the normalisation) and ``bounds_source`` (the run's
+        or measured here), ``rollouts`` and ``critic`` (the
         :func:`~cimorl.metrics.pareto_metrics` of each front on the normalised scale, reference
         point included; ``critic`` is ``None`` for envs without a batched reset),
         ``normalised_returns`` ``[W, K]``, ``episode`` (seed, steps, team return, where the
@@ -121,12 +164,19 @@ def evaluate_checkpoint(
 
     path, out = Path(path), Path(out_dir)
     state = load_checkpoint(path)
-    cfg = OmegaConf.create(state["config"])
+    saved = OmegaConf.create(state["config"])
+    cfg = saved.copy()
+    # the final evaluation's starts by default (older checkpoints: the evaluations')
+    cfg.experiment.eval_episodes = saved.experiment.get(
+        "final_eval_episodes", saved.experiment.eval_episodes
+    )
     for key, value in overrides.items():
         if key not in OVERRIDABLE:
             raise ConfigError(f"unknown evaluation option {key!r}; options: {list(OVERRIDABLE)}")
         cfg.experiment[key] = value
     x = cfg.experiment
+    if x.eval_episodes < 1:
+        raise ConfigError(f"eval_episodes must be >= 1 (starts per weight), got {x.eval_episodes}")
     actions = x.get("eval_actions", "mean")  # checkpoints from before the option: the mean
     try:
         validate_device(x.device, "device")
@@ -136,8 +186,8 @@ def evaluate_checkpoint(
         raise ConfigError(
             f"{err} (the run's experiment.device: override it with device=)"
         ) from None
-    bounds = ReturnBounds.from_dict(state["run"]["bounds"])  # [K] each: K before any build
-    ref_point = validate_ref_point(ref_point, len(bounds.low), where="ref_point")
+    saved_bounds = ReturnBounds.from_dict(state["run"]["bounds"])  # [K] each: K before any build
+    ref_point = validate_ref_point(ref_point, len(saved_bounds.low), where="ref_point")
     make_env = make_env_factory(cfg.env, x.device)
     algorithm = load_policy(state, make_env(1, x.eval_seed), device=x.device)
     if not 1 <= x.eval_weights <= algorithm.archive.weights.shape[0]:
@@ -145,6 +195,18 @@ def evaluate_checkpoint(
             f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
             "(the evaluation weights are the first points of w*)"
         )
+    bounds = _run_bounds(state, saved, x.eval_seed, x.eval_weights, x.eval_episodes)
+    bounds_source = "the run's, measured on the same starts"
+    if bounds is None:  # other starts: the random and scripted levels of these starts
+        bounds = compute_bounds(
+            make_env,
+            max_steps=cfg.env.max_steps,
+            seed=x.eval_seed,
+            episodes=x.eval_episodes,
+            gamma=cfg.algo.gamma,
+            copies=x.eval_weights,
+        )
+        bounds_source = "measured on this evaluation's starts (other than the run's)"
     evaluator = Evaluator(
         make_env,
         algorithm.archive.weights[: x.eval_weights].clone(),
@@ -168,7 +230,16 @@ def evaluate_checkpoint(
     )
     out.mkdir(parents=True, exist_ok=True)
     stability = _stability(algorithm, make_env, cfg)
-    episode, files = _episode_plots(algorithm, make_env, cfg, out)
+    episode, files = _episode_plots(
+        algorithm.policy,
+        algorithm.transforms,
+        make_env,
+        seed=x.eval_seed,
+        max_steps=cfg.env.max_steps,
+        num_objectives=algorithm.num_objectives,
+        title=f"{cfg.algo.name} on {cfg.env.name}",
+        out=out,
+    )
     weights = evaluator.weights.cpu().numpy()
     returns = np.asarray(ev["returns"])  # [W, K]
     names = objective_names(make_env(1, x.eval_seed), returns.shape[1])
@@ -206,13 +277,16 @@ def evaluate_checkpoint(
         "seed": cfg.seed,
         "frames": state["run"]["frames"],
         "iterations": state["run"]["iteration"],
+        "policy": "checkpoint",
         "eval_seed": x.eval_seed,
+        "eval_episodes": x.eval_episodes,
         "eval_actions": actions,
         "objectives": names,
         "weights": weights,
         "returns": returns,
         "returns_discounted": ev["returns_discounted"],
         "bounds": bounds.to_dict(),
+        "bounds_source": bounds_source,
         "rollouts": ev["metrics"],
         "critic": ev.get("critic_metrics"),
         "normalised_returns": ev["normalised_returns"],
@@ -239,43 +313,55 @@ def _plot_regions(env: Any, state: TensorDictBase) -> list[dict[str, Any]]:
 
 @torch.no_grad()
 def _episode_plots(
-    algorithm: Algorithm, make_env: EnvFactory, cfg: Any, out: Path
+    policy: Any,
+    transforms: list[Any],
+    make_env: EnvFactory,
+    *,
+    seed: int,
+    max_steps: int,
+    num_objectives: int,
+    title: str,
+    out: Path,
 ) -> tuple[dict[str, Any], dict[str, Path | None]]:
-    """One deterministic episode of the acting policy: ``trajectories.png`` and ``weights.png``."""
+    """One deterministic episode of the acting policy: ``trajectories.png`` and ``weights.png``.
+
+    ``weights.png`` is drawn where the episode carries weights (``concentration`` of a weight
+    predictor, else ``weights``); a policy with none (a scripted controller) gets ``None``.
+    """
     from cimorl.plots import plot_trajectories, plot_weight_trajectories
 
-    seed = cfg.experiment.eval_seed
     base = make_env(1, seed)
-    env = TransformedEnv(base, Compose(*[t.clone() for t in algorithm.transforms]))
+    env = TransformedEnv(base, Compose(*[t.clone() for t in transforms]))
     with set_interaction_type(InteractionType.DETERMINISTIC):
-        td = env.rollout(cfg.env.max_steps, algorithm.policy, break_when_any_done=True)[0]  # [T]
-    groups = list(algorithm.modules)
-    names = objective_names(base, algorithm.num_objectives)
+        td = env.rollout(max_steps, policy, break_when_any_done=True)[0]  # [T]
+    groups = list(env.full_action_spec.keys())
+    names = objective_names(base, num_objectives)
     rewards = torch.cat([td["next", g, "reward"] for g in groups], -2)  # [T, N, K]
-    learnt = all((g, "concentration") in td.keys(True) for g in groups)
+    keys = td.keys(True)
+    learnt = all((g, "concentration") in keys for g in groups)
     key = "concentration" if learnt else "weights"
-    episode = {
-        "seed": seed,
-        "steps": td.shape[0],
-        "team_return": rewards.sum(0).mean(0),
-        "weights_source": (
+    episode = {"seed": seed, "steps": td.shape[0], "team_return": rewards.sum(0).mean(0)}
+    files: dict[str, Path | None] = {"weights": None}
+    if all((g, key) in keys for g in groups):
+        episode["weights_source"] = (
             "concentration of the weight predictor (its mean weights)"
             if learnt
             else "fixed weights: this algorithm has no weight predictor"
-        ),
-    }
-    teams = None
-    if len(groups) > 1:  # teams are the coalitions to draw (a policy shared by the teams)
-        teams = torch.cat([torch.full((td[g, key].shape[-2],), i) for i, g in enumerate(groups)])
-    files: dict[str, Path | None] = {
-        "weights": plot_weight_trajectories(
+        )
+        teams = None
+        if len(groups) > 1:  # teams are the coalitions to draw (a policy shared by the teams)
+            teams = torch.cat(
+                [torch.full((td[g, key].shape[-2],), i) for i, g in enumerate(groups)]
+            )
+        files["weights"] = plot_weight_trajectories(
             torch.cat([td[g, key] for g in groups], -2),
             out / FILES["weights"],
             names,
             groups=teams,
             group_name="team",
         )
-    }
+    else:
+        episode["weights_source"] = "none: the policy acts without objective weights"
     files["trajectories"] = None
     state = td.get("state", None)
     if isinstance(state, TensorDictBase) and "pos" in state.keys():
@@ -288,9 +374,152 @@ def _episode_plots(
             out / FILES["trajectories"],
             _plot_regions(base, state[0]),
             groups=teams,
-            title=f"{cfg.algo.name} on {cfg.env.name}: one episode (seed {seed})",
+            title=f"{title}: one episode (seed {seed})",
         )
     else:
         episode["trajectories"] = "skipped: the env has no state with agent positions"
     env.close()
     return episode, files
+
+
+def evaluate_scripted(
+    env: Any,
+    out_dir: Path | str,
+    *,
+    eval_weights: int = 32,
+    episodes: int = 16,
+    seed: int = 12345,
+    weights_seed: int = 0,
+    num_eval_weights: int = 500,
+    gamma: float = 0.99,
+    rho: float = 0.01,
+    ref_point: list[float] | None = None,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """Evaluate the scripted controller of ``env``'s scenario; write ``metrics.json`` and plots.
+
+    The checkpoint protocol of :func:`evaluate_checkpoint` without a checkpoint: ``episodes``
+    starts per weight for each of the first ``eval_weights`` points of ``w*``
+    (:func:`evaluation_weights` from ``weights_seed``), returns normalised with
+    :func:`~cimorl.training.bounds.compute_bounds` on the same starts (0: random, 1: upper
+    bound). The controller ignores the weights, so its front is one point
+    (:data:`SCRIPTED_NOTE`, written as ``note``); there is no critic front and no weight plot.
+
+    Args:
+        env: an env config as ``cimorl-train`` takes it (``_target_``, ``max_steps``,
+            ``options``, ``name``).
+        out_dir: output dir (created).
+        eval_weights, episodes, seed: the evaluation weights, starts per weight, env seed.
+        weights_seed, num_eval_weights: how ``w*`` is drawn (a run's ``experiment.weights_seed``
+            and ``algo.num_eval_weights``).
+        gamma, rho: the discount of the discounted returns, the utility's augmentation.
+        ref_point: ``[K]`` hypervolume reference in normalised units (default 0: random).
+        device: where the env runs.
+
+    Raises:
+        ConfigError: a scenario without a scripted controller, a bad count or reference point,
+            a device this machine lacks.
+    """
+    from cimorl.plots import plot_front, plot_normalised_returns
+
+    out = Path(out_dir)
+    validate_device(device, "device")
+    if episodes < 1:
+        raise ConfigError(f"episodes must be >= 1 (starts per weight), got {episodes}")
+    env_cfg = OmegaConf.create(OmegaConf.to_container(OmegaConf.create(env), resolve=True))
+    name = env_cfg.get("name", env_cfg.get("_target_"))
+    make_env = make_env_factory(env_cfg, device)
+    probe = make_env(1, seed)
+    policy = scripted_policy(probe)
+    if policy is None:
+        raise ConfigError(
+            f"env {name!r} ({env_cfg.get('_target_')}) has no scripted controller "
+            "(Scenario.scripted_policy): policy=scripted needs a cimorl scenario that ships one, "
+            "e.g. env=resource or env=attack_defend"
+        )
+    k = next(iter(probe.full_reward_spec.values(True, True))).shape[-1]
+    ref_point = validate_ref_point(ref_point, k, where="ref_point")
+    weights = evaluation_weights(k, eval_weights, seed=weights_seed, size=num_eval_weights)
+    max_steps = int(env_cfg.max_steps)
+    bounds = compute_bounds(
+        make_env,
+        max_steps=max_steps,
+        seed=seed,
+        episodes=episodes,
+        gamma=gamma,
+        copies=eval_weights,
+    )
+    evaluator = Evaluator(
+        make_env,
+        weights.to(device),
+        bounds,
+        max_steps=max_steps,
+        seed=seed,
+        episodes=episodes,
+        rho=rho,
+        gamma=gamma,
+        ref_point=ref_point,
+    )
+    ev = evaluator.evaluate_module(policy)
+    w = weights.numpy()
+    ev["metrics"]["expected_utility_conditioned"] = conditioned_utility(
+        ev["normalised_returns"], w, rho
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"scripted on {name}"
+    episode, files = _episode_plots(
+        policy,
+        [],
+        make_env,
+        seed=seed,
+        max_steps=max_steps,
+        num_objectives=k,
+        title=title,
+        out=out,
+    )
+    returns = np.asarray(ev["returns"])  # [W, K], every row the same
+    names = objective_names(probe, k)
+    files["front"] = plot_front(
+        {
+            "scripted controller (one point: it ignores w)": bounds.normalise(
+                front_from_returns(returns)
+            )
+        },
+        out / FILES["front"],
+        objective_names=names,
+        title=f"{title}: normalised returns",
+    )
+    files["critic_front"] = None  # no critic
+    files["normalised_returns"] = plot_normalised_returns(
+        {"scripted": returns},
+        out / FILES["normalised_returns"],
+        names,
+        bounds=bounds.pair(),
+        title=title,
+    )
+    result = {
+        "policy": "scripted",
+        "algo": "scripted",
+        "controller": type(policy).__name__,
+        "env": name,
+        "note": SCRIPTED_NOTE,
+        "eval_seed": seed,
+        "eval_episodes": episodes,
+        "eval_actions": "mean",  # a scripted controller is deterministic
+        "weights_seed": weights_seed,
+        "objectives": names,
+        "weights": w,
+        "returns": returns,
+        "returns_discounted": ev["returns_discounted"],
+        "bounds": bounds.to_dict(),
+        "bounds_source": "measured on this evaluation's starts",
+        "rollouts": ev["metrics"],
+        "critic": None,
+        "normalised_returns": ev["normalised_returns"],
+        "episode": episode,
+        "files": {k: None if v is None else str(v) for k, v in files.items()},
+    }
+    result["files"]["metrics"] = str(out / FILES["metrics"])
+    result = to_jsonable(result)
+    (out / FILES["metrics"]).write_text(json.dumps(result, indent=2))
+    return result

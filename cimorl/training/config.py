@@ -100,10 +100,14 @@ class TrainConfig:
 class EvalConfig:
     """Options of ``cimorl-eval``; their defaults live in ``cimorl/conf/eval.yaml``."""
 
-    checkpoint: str = MISSING  # a checkpoint.pt written by cimorl-train
+    policy: str = MISSING  # checkpoint | scripted (the scenario's scripted controller, env=...)
+    checkpoint: str | None = MISSING  # a checkpoint.pt written by cimorl-train (policy=checkpoint)
+    env: EnvConfig = MISSING  # policy=scripted: the env, as cimorl-train takes it
     out: str = MISSING  # output dir (also Hydra's run dir)
     eval_weights: int | None = MISSING  # the first N of w*; null: the run's experiment.eval_weights
+    episodes: int | None = MISSING  # starts per weight; null: the run's final_eval_episodes
     seed: int | None = MISSING  # env seed; null: the run's experiment.eval_seed
+    weights_seed: int | None = MISSING  # policy=scripted: the seed of w*; null: training's
     actions: str | None = MISSING  # mean | sample; null: the run's experiment.eval_actions
     device: str | None = MISSING  # null: the run's experiment.device
     ref_point: list[float] | None = MISSING  # [K], normalised units; null: the run's

@@ -64,10 +64,12 @@ def test_evaluate_checkpoint_writes_metrics_and_plots(algo, checkpoints, tmp_pat
     assert episode["steps"] == 10 and finite(episode["team_return"])
     source = "concentration" if algo == "cimorl" else "fixed weights"
     assert episode["weights_source"].startswith(source)
-    if not EVAL[algo]:  # the run's own weights, env seed, bounds and reference point
+    if not EVAL[algo]:  # the final evaluation's weights, starts, bounds and reference point
         run = json.loads((checkpoints[algo].parent / "metrics.json").read_text())
-        assert result["returns"] == run["evaluations"][-1]["returns"]
-        assert result["rollouts"] == run["evaluations"][-1]["metrics"]
+        final = run["final_evaluations"]["final"]
+        assert result["eval_episodes"] == run["summary"]["final_eval_episodes"]
+        assert result["returns"] == final["returns"]
+        assert result["rollouts"] == final["metrics"]
         assert result["bounds"] == run["summary"]["bounds"]
 
 
@@ -207,3 +209,77 @@ def test_a_team_size_the_policy_cannot_take_is_named(checkpoints, tmp_path):
 
     with pytest.raises(ConfigError, match="team size 1: the policy cannot act with it"):
         evaluate_team_sizes(checkpoints["cimorl"], [1], tmp_path)
+
+
+#: the resource scenario at its smallest that still has a scripted controller to measure
+SMALL_RESOURCE = {
+    "name": "resource",
+    "_target_": "cimorl.envs:ResourceAssignmentEnv",
+    "max_steps": 12,
+    "options": {"n_agents": 3, "n_consumers": 2},
+}
+
+
+def test_the_scripted_controller_is_evaluated_without_a_checkpoint(tmp_path):
+    from cimorl.training import evaluate_scripted
+
+    r = evaluate_scripted(SMALL_RESOURCE, tmp_path, eval_weights=3, episodes=2, seed=5)
+    assert json.loads((tmp_path / FILES["metrics"]).read_text()) == r
+    assert (r["policy"], r["controller"], r["eval_episodes"]) == (
+        "scripted",
+        "ResourceHeuristic",
+        2,
+    )
+    for name in ("metrics", "front", "normalised_returns", "trajectories"):
+        assert (tmp_path / FILES[name]).stat().st_size > 0, name
+    assert r["files"]["critic_front"] is None and r["files"]["weights"] is None
+    norm = np.asarray(r["normalised_returns"])  # [W, K]
+    assert norm.shape == (3, 4)
+    # it ignores the weights: one point, said so; the bounds were measured on its very starts,
+    # so its returns are exactly the scripted level of those bounds
+    np.testing.assert_allclose(norm, np.tile(norm[0], (3, 1)))
+    np.testing.assert_allclose(norm[0], r["bounds"]["scripted_normalised"], rtol=1e-9)
+    assert r["rollouts"]["cardinality"] == 1 and "ignores the objective weights" in r["note"]
+    assert r["rollouts"]["expected_utility"] == pytest.approx(
+        r["rollouts"]["expected_utility_conditioned"]
+    )
+    other = evaluate_scripted(SMALL_RESOURCE, tmp_path / "b", eval_weights=3, episodes=3, seed=5)
+    assert other["bounds"]["low"] != r["bounds"]["low"]  # other starts, other random level
+
+
+def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, capsys, caplog):
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    argv = [
+        "policy=scripted",
+        *("env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"),
+        *("env.max_steps=8", "eval_weights=2", "episodes=2", f"out={tmp_path / 'ad'}"),
+    ]
+    monkeypatch.setattr(sys, "argv", ["cimorl-eval", *argv, *quiet])
+    main()
+    text = capsys.readouterr().out
+    assert "scripted controller (AttackDefendHeuristic) on attack_defend" in text
+    assert "2 weights x 2 starts" in text and "front is one point" in text
+    result = json.loads((tmp_path / "ad" / FILES["metrics"]).read_text())
+    assert np.asarray(result["returns"]).shape == (2, 2) and result["episode"]["steps"] == 8
+    # a scenario without a scripted controller, a checkpoint run given an env: one clear error
+    for args, message in (
+        (["policy=scripted", "env=pettingzoo", "env.max_steps=4"], "has no scripted controller"),
+        (["env=attack_defend", "checkpoint=x.pt"], "is for policy=scripted"),
+        ([], "needs checkpoint=PATH"),
+    ):
+        caplog.clear()
+        monkeypatch.setattr(sys, "argv", ["cimorl-eval", *args, f"out={tmp_path / 'x'}", *quiet])
+        with (
+            caplog.at_level(logging.ERROR, logger="cimorl.apps.evaluate"),
+            pytest.raises(SystemExit) as e,
+        ):
+            main()
+        assert e.value.code == 2 and message in caplog.text, args
+
+
+def test_other_starts_of_a_checkpoint_get_bounds_measured_on_them(checkpoints, tmp_path):
+    run = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "a")
+    other = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "b", eval_episodes=3)
+    assert run["bounds_source"].startswith("the run's") and run["eval_episodes"] == 2
+    assert other["bounds_source"].startswith("measured") and other["eval_episodes"] == 3
+    assert other["bounds"]["low"] != run["bounds"]["low"]
