@@ -1,10 +1,15 @@
-# cimorl-match: policies of cimorl-train checkpoints play the attacker-defender scenario against
-# each other, rotated over the teams; the score table in `out` (docs/attack_defend.md).
+# cimorl-match: policies of cimorl-train checkpoints (and the scenario's scripted controller) play
+# the attacker-defender scenario against each other, rotated over the teams; the score table in
+# `out` (docs/attack_defend.md).
 defaults:
   - _schema/match@_here_
+  - env: attack_defend  # used only when every entry is scripted (else the first checkpoint's env)
   - _self_
 
-checkpoints: ???     # one checkpoint.pt per team, e.g. [a/checkpoint.pt,b/checkpoint.pt,c/checkpoint.pt]
+# one entry per team: a checkpoint.pt, or `scripted` (the scenario's scripted controller;
+# `scripted:rush=0.7` sets AttackDefendHeuristic's share of rushers, options joined by `;`),
+# e.g. [a/checkpoint.pt,b/checkpoint.pt,scripted]
+checkpoints: ???
 out: outputs/match/${now:%Y-%m-%d}/${now:%H-%M-%S}
 episodes: 4          # seeded episodes per match (one batched env each)
 seed: 0              # env seed of every match (the same starts for every rotation)

@@ -118,7 +118,8 @@ class EvalConfig:
 class MatchConfig:
     """Options of ``cimorl-match``; their defaults live in ``cimorl/conf/match.yaml``."""
 
-    checkpoints: list[str] = MISSING  # one cimorl-train checkpoint per team
+    checkpoints: list[str] = MISSING  # one cimorl-train checkpoint (or scripted[:k=v]) per team
+    env: EnvConfig = MISSING  # the env when every entry is scripted (else the first checkpoint's)
     out: str = MISSING  # output dir (also Hydra's run dir)
     episodes: int = MISSING  # seeded episodes per match (one batched env each)
     seed: int = MISSING  # env seed of every match

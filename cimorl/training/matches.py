@@ -1,7 +1,8 @@
 """Attacker–defender matches between trained policies, rotated over the teams (paper Sec. VII-B).
 
-One policy per team (any mix of algorithms: CIMORL, MOMAPPO, CIMORL-MPPI, MO-MIX, scripted), N
-seeded episodes per match, and the paper's score per team and objective (Table "Multi-Objective
+One policy per team (any mix of algorithms: CIMORL, MOMAPPO, CIMORL-MPPI, MO-MIX, and the
+scenario's scripted controller: an entry ``scripted`` or ``scripted:rush=0.7`` in place of a
+checkpoint, :func:`policy_from_script`), N seeded episodes per match, and the paper's score per team and objective (Table "Multi-Objective
 Scores with Alternating Policies"):
 
 * attack objective m of team s (opponent ``o(s, m) = (s + 1 + m) % T``, the env's order):
@@ -17,6 +18,7 @@ paper's scenarios a–c: every policy plays every team once.
 from __future__ import annotations
 
 import csv
+import inspect
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,9 +36,12 @@ from cimorl.errors import ConfigError
 
 __all__ = [
     "MatchPolicy",
+    "is_scripted",
     "match_scores",
+    "parse_scripted",
     "play_match",
     "policy_from_checkpoint",
+    "policy_from_script",
     "rotations",
     "run_tournament",
     "scripted_policy",
@@ -89,6 +94,76 @@ def policy_from_checkpoint(
     if w.shape != (k,) or (w < 0).any() or not torch.isclose(w.sum(), torch.tensor(1.0)):
         raise ConfigError(f"weights must be {k} values >= 0 summing to 1, got {w.tolist()}")
     return MatchPolicy(label, algorithm.eval_policy(), weights=w)
+
+
+#: the entry of ``run_tournament``'s ``checkpoints`` that plays the scenario's scripted controller
+SCRIPTED = "scripted"
+
+
+def is_scripted(entry: Path | str) -> bool:
+    """``entry`` names the scripted controller (``scripted`` or ``scripted:key=value,...``)."""
+    text = str(entry)
+    return text == SCRIPTED or text.startswith(SCRIPTED + ":")
+
+
+def parse_scripted(entry: str) -> dict[str, Any]:
+    """The options of a ``scripted:key=value[;key=value]`` entry (values read as YAML scalars).
+
+    ``scripted`` alone has none; ``scripted:rush=0.7`` sets the controller's ``rush``. Options
+    are separated by ``;`` (a ``,`` would split the entry in a Hydra list).
+    """
+    import yaml
+
+    if not is_scripted(entry):
+        raise ConfigError(f"{entry!r} is not a scripted entry ('scripted' or 'scripted:k=v')")
+    _, _, spec = str(entry).partition(":")
+    options: dict[str, Any] = {}
+    for item in filter(None, (part.strip() for part in spec.split(";"))):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(
+                f"scripted entry {entry!r}: option {item!r} is not key=value "
+                "(e.g. scripted:rush=0.7)"
+            )
+        options[key.strip()] = yaml.safe_load(value)
+    return options
+
+
+def policy_from_script(
+    env: EnvBase, options: Mapping[str, Any] | None = None, *, name: str | None = None
+) -> MatchPolicy:
+    """A :class:`MatchPolicy` of ``env``'s scripted controller (:meth:`Scenario.scripted_policy`).
+
+    ``options`` override the controller's constructor arguments (``AttackDefendHeuristic``'s
+    ``rush``, ``guard_radius``, ...); the others keep the scenario's values. The controller acts
+    for every team; the match keeps its actions for the teams it plays.
+    """
+    scenario = scenario_of(env)
+    base = None if scenario is None else scenario.scripted_policy()
+    if base is None:
+        raise ConfigError(
+            "the match env's scenario has no scripted controller (Scenario.scripted_policy)"
+        )
+    options = dict(options or {})
+    module = base
+    if options:
+        params = [p for p in inspect.signature(type(base)).parameters if p != "self"]
+        unknown = sorted(set(options) - set(params))
+        if unknown:
+            raise ConfigError(
+                f"scripted option(s) {unknown} are not arguments of {type(base).__name__}; "
+                f"it takes {params}"
+            )
+        kwargs = {p: getattr(base, p) for p in params if hasattr(base, p)}
+        try:
+            module = type(base)(**{**kwargs, **options})
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"scripted options {options}: {err}") from None
+    label = name or (
+        SCRIPTED
+        + (" (" + ", ".join(f"{k}={v}" for k, v in options.items()) + ")" if options else "")
+    )
+    return MatchPolicy(label, module)
 
 
 def rotations(n: int) -> list[list[int]]:
@@ -258,12 +333,16 @@ def run_tournament(
     weights: Sequence[float] | None = None,
     actions: str = "mean",
     plots: bool = True,
+    env: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Rotate the checkpoints' policies over the teams, play every match, write the score table.
 
-    Writes ``matches.csv``, ``matches.md``, ``matches.json`` and ``match_<r>.png`` (one
-    episode's trajectories per match) into ``out``; returns the table's rows (one per match and
-    team). The env is the first checkpoint's (``team_size`` agents per team if given).
+    An entry ``scripted`` (or ``scripted:rush=0.7``, :func:`parse_scripted`) plays the scenario's
+    scripted controller instead of a checkpoint's policy. Writes ``matches.csv``, ``matches.md``,
+    ``matches.json`` and ``match_<r>.png`` (one episode's trajectories per match) into ``out``;
+    returns the table's rows (one per match and team). The env is the first checkpoint's, or
+    ``env`` (a ``cimorl-train`` env config) when every entry is scripted; ``team_size`` agents
+    per team if given.
     """
     from omegaconf import OmegaConf
 
@@ -272,20 +351,31 @@ def run_tournament(
 
     if len(checkpoints) < 2:
         raise ConfigError(f"a tournament needs at least two checkpoints, got {len(checkpoints)}")
-    configs = [OmegaConf.create(load_checkpoint(p)["config"]) for p in checkpoints]
-    env_cfg = configs[0].env.copy()
-    for path, cfg in zip(checkpoints, configs, strict=True):
+    entries = [str(p) for p in checkpoints]
+    paths = [p for p in entries if not is_scripted(p)]
+    configs = {p: OmegaConf.create(load_checkpoint(p)["config"]) for p in paths}
+    if paths:
+        env_cfg = configs[paths[0]].env.copy()
+        source = f"env.options.n_teams of {paths[0]}"
+    elif env is not None:  # every team scripted: the env given
+        env_cfg = OmegaConf.create(dict(env))
+        source = "env.options.n_teams"
+    else:
+        raise ConfigError(
+            "every entry is scripted: give the env to play on (cimorl-match env=attack_defend)"
+        )
+    for path, cfg in configs.items():
         if cfg.env._target_ != env_cfg._target_:
             raise ConfigError(
-                f"{path} was trained on env {cfg.env.name!r}, {checkpoints[0]} on "
+                f"{path} was trained on env {cfg.env.name!r}, {paths[0]} on "
                 f"{env_cfg.name!r}: every policy of a match must come from the same scenario"
             )
     options = dict(env_cfg.get("options", {}) or {})
-    teams = int(options.get("n_teams", len(checkpoints)))
-    if teams != len(checkpoints):
+    teams = int(options.get("n_teams", len(entries)))
+    if teams != len(entries):
         raise ConfigError(
-            f"the env has {teams} teams (env.options.n_teams of {checkpoints[0]}), got "
-            f"{len(checkpoints)} checkpoints: give one checkpoint per team"
+            f"the env has {teams} teams ({source}), got {len(entries)} checkpoints: give one "
+            "checkpoint (or scripted entry) per team"
         )
     if team_size is not None:
         env_cfg.options.n_agents = int(team_size)
@@ -293,13 +383,20 @@ def run_tournament(
     env_cfg.max_steps = steps
     make_env = make_env_factory(env_cfg)
     template = make_env(1, 0)
+    if not hasattr(getattr(scenario_of(template), "config", None), "home_radius"):
+        raise ConfigError(
+            "matches are played on the attacker-defender scenario (env=attack_defend)"
+        )
     k = template.full_reward_spec[next(iter(template.full_action_spec.keys())), "reward"].shape[-1]
     policies = []
-    for path, cfg in zip(checkpoints, configs, strict=True):
-        trained_k = int(cfg.env.get("options", {}).get("n_teams", k))
+    for entry in entries:
+        if is_scripted(entry):
+            policies.append(policy_from_script(template, parse_scripted(entry)))
+            continue
+        trained_k = int(configs[entry].env.get("options", {}).get("n_teams", k))
         if trained_k != k:
-            raise ConfigError(f"{path} has {trained_k} objectives, the match env {k}")
-        policies.append(policy_from_checkpoint(path, make_env(episodes, 0), weights=weights))
+            raise ConfigError(f"{entry} has {trained_k} objectives, the match env {k}")
+        policies.append(policy_from_checkpoint(entry, make_env(episodes, 0), weights=weights))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
 
 from cimorl.envs import AttackDefendEnv
 from cimorl.errors import ConfigError
-from cimorl.training import play_match, rotations, scripted_policy
+from cimorl.training import (
+    make_env_factory,
+    play_match,
+    policy_from_script,
+    rotations,
+    run_tournament,
+    scripted_policy,
+)
+from cimorl.training.matches import is_scripted, parse_scripted
 
 OPTIONS = {"n_teams": 2, "n_agents": 3, "destroy_radius": 1e-3}  # nobody is destroyed
 
@@ -88,3 +98,100 @@ def test_a_match_needs_one_policy_per_team_and_the_attack_defend_scenario():
 
     with pytest.raises(ConfigError, match="attacker-defender"):
         play_match(lambda e: ResourceAssignmentEnv(num_envs=e), [rusher], episodes=1)
+
+
+#: a cimorl-train env config of the attacker-defender scenario at its smallest
+SMALL = {
+    "name": "attack_defend",
+    "_target_": "cimorl.envs:AttackDefendEnv",
+    "max_steps": 40,
+    "options": {"n_teams": 2, "n_agents": 2},
+}
+
+
+def test_scripted_entries_parse_their_options_and_refuse_unknown_ones():
+    assert [is_scripted(e) for e in ("scripted", "scripted:rush=0.7", "a/scripted.pt")] == [
+        True,
+        True,
+        False,
+    ]
+    assert parse_scripted("scripted") == {}
+    assert parse_scripted("scripted:rush=0.7;guard_radius=0.4") == {
+        "rush": 0.7,
+        "guard_radius": 0.4,
+    }
+    env = make_env_factory(SMALL)(1, 0)
+    policy = policy_from_script(env, {"rush": 1.0})
+    assert policy.name == "scripted (rush=1.0)" and policy.module.rush == 1.0
+    # the options not given keep the scenario's values
+    assert policy.module.avoid_radius == env.scenario.scripted_policy().avoid_radius
+    with pytest.raises(ConfigError, match=r"not arguments of AttackDefendHeuristic; it takes"):
+        policy_from_script(env, {"speed": 2})
+    with pytest.raises(ConfigError, match="rush must be in"):
+        policy_from_script(env, {"rush": 2.0})
+    with pytest.raises(ConfigError, match="not key=value"):
+        parse_scripted("scripted:rush")
+
+
+def test_scripted_against_scripted_is_symmetric_in_expectation():
+    make = make_env_factory(SMALL)
+    script = policy_from_script(make(1, 0))
+    r = play_match(lambda e: make(e, 0), [script, script], episodes=256, seed=0, max_steps=40)
+    attack, defence = r.scores[:, 0], r.scores[:, 1]  # [T]
+    assert attack.min() > 0  # both teams reach the other's home
+    assert abs(attack[0] - attack[1]) <= 0.15 * attack.mean()
+    # zero-sum between two teams: one team's attack is the other's lost defence
+    assert torch.allclose(defence.flip(0), -attack)
+    assert abs(r.wins[0] - r.wins[1]) <= 16  # of 256 episodes (ties win for nobody)
+
+
+def test_a_team_that_rushes_outscores_one_that_stays_home(tmp_path):
+    rows = run_tournament(
+        ["scripted:rush=1.0", "scripted:rush=0.0"],
+        tmp_path,
+        episodes=8,
+        seed=0,
+        max_steps=40,
+        plots=False,
+        env=SMALL,
+    )
+    for row in rows:  # whichever team it plays, in both rotations
+        rushing = row["policy"] == "scripted (rush=1.0)"
+        assert (row["attack +1"] > 0) == rushing and (row["defence"] < 0) != rushing
+    assert [r["wins"] for r in rows if r["policy"] == "scripted (rush=0.0)"] == [0, 0]
+
+
+def test_a_scripted_team_plays_a_checkpoint_in_the_rotation(tiny_checkpoints, tmp_path):
+    checkpoint = tiny_checkpoints["momappo"]  # attack-defend, 2 teams of 2
+    rows = run_tournament(["scripted", checkpoint], tmp_path, episodes=2, seed=1, max_steps=8)
+    assert [(r["match"], r["team"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    for team in (0, 1):  # the scripted controller plays every team once
+        assert {r["policy"].split()[0] for r in rows if r["team"] == team} == {
+            "scripted",
+            "momappo",
+        }
+    assert "| scripted |" in (tmp_path / "matches.md").read_text()
+    assert all(isinstance(r["wins"], int) for r in rows)
+    with pytest.raises(ConfigError, match="every entry is scripted: give the env"):
+        run_tournament(["scripted", "scripted"], tmp_path / "x")
+    with pytest.raises(ConfigError, match="attacker-defender"):
+        env = {**SMALL, "_target_": "cimorl.envs:ResourceAssignmentEnv", "options": {}}
+        run_tournament(["scripted", "scripted"], tmp_path / "y", env=env)
+
+
+def test_cimorl_match_takes_scripted_entries_as_written(tmp_path, monkeypatch, capsys):
+    from cimorl.apps.match import main, quote_options
+
+    assert quote_options("checkpoints=[scripted:rush=0.7,a.pt]") == (
+        "checkpoints=['scripted:rush=0.7',a.pt]"
+    )
+    assert quote_options("episodes=3") == "episodes=3"
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    argv = [
+        "checkpoints=[scripted,scripted:rush=0.7]",  # every team scripted: env=, two teams
+        *("env.options.n_agents=2", "episodes=1", "max_steps=5", f"out={tmp_path / 'm'}"),
+    ]
+    monkeypatch.setattr(sys, "argv", ["cimorl-match", *argv, *quiet])
+    main()
+    text = capsys.readouterr().out
+    assert "| scripted (rush=0.7) |" in text and "| scripted |" in text
