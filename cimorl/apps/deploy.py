@@ -2,7 +2,8 @@
 
 Run ``cimorl-deploy checkpoint=run/checkpoint.pt --dry-run`` to fly the shipped vehicle
 simulator (no vehicles needed), or give ``connections=[...]`` / ``base_port=`` for real ones
-(``docs/mavlink.md``). Ctrl-C lands every vehicle before exiting.
+(``docs/mavlink.md``); ``cimorl-deploy --dry-run policy=scripted env=resource`` flies the
+scenario's scripted controller, no checkpoint needed. Ctrl-C lands every vehicle before exiting.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from cimorl.apps._errors import EXIT_CONFIG, creatable_run_dir, one_paragraph_errors
 from cimorl.apps.config import register_configs
+from cimorl.errors import ConfigError
 from cimorl.training.deployment import deploy
 
 __all__ = ["main"]
@@ -29,9 +31,26 @@ def _app(cfg: DictConfig) -> None:
     out = Path(HydraConfig.get().runtime.output_dir)
     with one_paragraph_errors(log, "cimorl-deploy"):
         plain = OmegaConf.to_container(cfg, resolve=True)
+        given_env = [
+            o for o in HydraConfig.get().overrides.task if o.lstrip("+~").startswith("env")
+        ]
+        if cfg.policy not in ("checkpoint", "scripted"):
+            raise ConfigError(f"policy must be checkpoint or scripted, got {cfg.policy!r}")
+        if cfg.policy == "checkpoint" and cfg.checkpoint is None:
+            raise ConfigError(
+                "cimorl-deploy needs checkpoint=PATH (a cimorl-train checkpoint.pt), or "
+                "policy=scripted env=... for the scenario's scripted controller"
+            )
+        if cfg.policy == "checkpoint" and given_env:
+            raise ConfigError(
+                f"{given_env[0]!r} is for policy=scripted: a checkpoint brings its own env"
+            )
+        if cfg.policy == "scripted" and cfg.checkpoint is not None:
+            raise ConfigError("policy=scripted flies no checkpoint: leave checkpoint= out")
         score = deploy(
-            cfg.checkpoint,
+            cfg.checkpoint if cfg.policy == "checkpoint" else None,
             out,
+            env=plain["env"],
             dry_run=cfg.dry_run,
             connections=plain["connections"],
             host=cfg.host,
@@ -64,7 +83,7 @@ def _app(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    """Console entry: ``cimorl-deploy checkpoint=PATH [--dry-run] [steps=N] [out=DIR] ...``."""
+    """Console entry: ``cimorl-deploy checkpoint=PATH | policy=scripted env=NAME [--dry-run] ...``."""
     register_configs()
     sys.argv = [("dry_run=true" if a == "--dry-run" else a) for a in sys.argv]
     problem = creatable_run_dir("deploy", sys.argv[1:])

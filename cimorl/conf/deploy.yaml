@@ -1,16 +1,19 @@
-# cimorl-deploy: a cimorl-train checkpoint flies MAVLink vehicles (docs/mavlink.md). `--dry-run`
-# (or dry_run=true) flies the shipped vehicle simulator on free loopback ports instead.
+# cimorl-deploy: a cimorl-train checkpoint (or the scenario's scripted controller, policy=scripted)
+# flies MAVLink vehicles (docs/mavlink.md). `--dry-run` (or dry_run=true) flies the shipped
+# vehicle simulator on free loopback ports instead.
 defaults:
   - _schema/deploy@_here_
+  - env: resource    # policy=scripted only (a checkpoint brings its own env)
   - _self_
 
-checkpoint: ???      # a checkpoint.pt written by cimorl-train
+policy: checkpoint   # checkpoint | scripted (the scenario's scripted controller, no checkpoint)
+checkpoint: null     # a checkpoint.pt written by cimorl-train (policy=checkpoint)
 out: outputs/deploy/${now:%Y-%m-%d}/${now:%H-%M-%S}
 dry_run: false       # true: the shipped simulator (no vehicles needed)
 connections: null    # one pymavlink connection string per vehicle, vehicle v = agent v % n of team v // n
 host: 127.0.0.1      # with connections=null: udpin:<host>:<base_port + v>
 base_port: 14550
-steps: null          # control steps at mavlink.rate_hz; null: the checkpoint's env.max_steps
+steps: null          # control steps at mavlink.rate_hz; null: the env's max_steps
 seed: 0              # the mission's start, sampled by the scenario
 weights: null        # [K] preference of policies that act from given weights (MOMAPPO, MO-MIX)
 exchanges: 1         # weight-ODE neighbour exchanges per control step (one radio message); null: as trained

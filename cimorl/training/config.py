@@ -133,7 +133,9 @@ class MatchConfig:
 class DeployConfig:
     """Options of ``cimorl-deploy``; their defaults live in ``cimorl/conf/deploy.yaml``."""
 
-    checkpoint: str = MISSING  # a checkpoint.pt written by cimorl-train
+    policy: str = MISSING  # checkpoint | scripted (the scenario's scripted controller, env=...)
+    checkpoint: str | None = MISSING  # a checkpoint.pt written by cimorl-train (policy=checkpoint)
+    env: EnvConfig = MISSING  # policy=scripted: the env, as cimorl-train takes it
     out: str = MISSING  # output dir (also Hydra's run dir)
     dry_run: bool = MISSING  # fly the shipped vehicle simulator on free loopback ports
     connections: list[str] | None = MISSING  # one pymavlink connection string per vehicle

@@ -3,7 +3,8 @@
 :func:`deploy` loads a ``cimorl-train`` checkpoint onto a
 :class:`~cimorl.envs.mavlink.MAVLinkSwarmEnv` (the checkpoint's scenario), flies one mission with
 the decentralised policy (weight predictors with their own weights, the weight ODE limited to
-``exchanges`` neighbour exchanges per control step; other algorithms from given ``weights``),
+``exchanges`` neighbour exchanges per control step; other algorithms from given ``weights``;
+without a checkpoint, the scenario's scripted controller on a given ``env``),
 and writes to ``out``: ``flight.jsonl`` (the flight log), ``score.json`` (per-objective team
 returns of the flight; next to them the same policy closed loop in the simulated scenario from
 the flight's measured start, and the simulated scenario stepped open loop with the setpoints the
@@ -30,6 +31,7 @@ from cimorl.envs import FixedWeights
 from cimorl.envs.flight_log import read_flight_log
 from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkStartupError, MAVLinkSwarmEnv
 from cimorl.errors import ConfigError
+from cimorl.training.bounds import scripted_policy
 from cimorl.training.checkpoint import load_checkpoint
 from cimorl.training.envs import make_env_factory
 from cimorl.training.matches import policy_from_checkpoint
@@ -58,9 +60,14 @@ def set_exchanges(policy: torch.nn.Module, exchanges: int | None) -> int:
 
 
 def _acting(
-    path: Path, env: Any, weights: Sequence[float] | None, exchanges: int | None
+    path: Path | None, env: Any, weights: Sequence[float] | None, exchanges: int | None
 ) -> tuple[Any, TransformedEnv, bool, int]:
-    """``(module, env with its primers or fixed weights, predicts weights, ODEs limited)``."""
+    """``(module, env with its primers or fixed weights, predicts weights, ODEs limited)``.
+
+    ``path`` ``None``: the scenario's scripted controller (no weights, nothing to transform).
+    """
+    if path is None:
+        return scripted_policy(env), TransformedEnv(env, Compose()), False, 0
     policy = policy_from_checkpoint(path, env, weights=weights)
     if policy.primers is None:
         return policy.module, TransformedEnv(env, FixedWeights(policy.weights[None])), False, 0
@@ -86,11 +93,11 @@ def _team_return(td: TensorDict, groups: Sequence[str]) -> torch.Tensor:
 
 
 def _open_loop(
-    config: Any, flown: TensorDict, log: Path, arena: ArenaBox
+    env_cfg: Any, flown: TensorDict, log: Path, arena: ArenaBox
 ) -> tuple[dict[str, float], TensorDict]:
     """The simulated scenario stepped with the setpoints the vehicles were sent (holds included),
     from the measured start: the position gap (arena units) and that replay's rollout."""
-    sim = make_env_factory(config.env)(1, 0)
+    sim = make_env_factory(env_cfg)(1, 0)
     sc = sim.scenario
     steps = read_flight_log(log)["episodes"][-1]["steps"][: flown.shape[0]]
     td = sim.reset(TensorDict({"state": flown[0]["state"].unsqueeze(0)}, [1]))
@@ -113,9 +120,10 @@ def _open_loop(
 
 
 def deploy(
-    checkpoint: Path | str,
+    checkpoint: Path | str | None,
     out: Path | str,
     *,
+    env: Mapping[str, Any] | None = None,
     dry_run: bool = False,
     connections: Sequence[str] | None = None,
     host: str = "127.0.0.1",
@@ -129,28 +137,43 @@ def deploy(
 ) -> dict[str, Any]:
     """Fly one mission of ``steps`` control steps with the checkpoint's policy; see the module.
 
+    ``checkpoint`` ``None`` flies the scripted controller of ``env``'s scenario
+    (:meth:`Scenario.scripted_policy`; ``env`` a ``cimorl-train`` env config), with no weights.
+
     Raises:
-        ConfigError: not a checkpoint, a scenario without a MAVLink face, bad options, no
-            pymavlink, or a vehicle that was not ready at start-up (nothing is left flying).
+        ConfigError: not a checkpoint, a scenario without a MAVLink face or (no checkpoint)
+            without a scripted controller, bad options, no pymavlink, or a vehicle that was not
+            ready at start-up (nothing is left flying).
     """
-    path, out = Path(checkpoint), Path(out)
+    from omegaconf import OmegaConf
+
+    path, out = (None if checkpoint is None else Path(checkpoint)), Path(out)
     if importlib.util.find_spec("pymavlink") is None:
         raise ConfigError(
             "cimorl-deploy needs pymavlink: pip install -c constraints.txt -e '.[mavlink]'"
         )
-    state = load_checkpoint(path)
-    from omegaconf import OmegaConf
-
-    config = OmegaConf.create(state["config"])
-    steps = int(config.env.max_steps) if steps is None else int(steps)
+    if path is None:
+        if env is None:
+            raise ConfigError("deploy needs a checkpoint, or an env for the scripted controller")
+        env_cfg = OmegaConf.create(dict(env))
+        label, source = "scripted", f"env {env_cfg.get('name')!r}"
+    else:
+        config = OmegaConf.create(load_checkpoint(path)["config"])
+        env_cfg, label, source = config.env, config.algo.name, str(path)
+    steps = int(env_cfg.max_steps) if steps is None else int(steps)
     if steps < 1:
         raise ConfigError(f"steps must be >= 1, got {steps}")
-    config.env.max_steps = steps  # the mission's length (the scenario truncates there)
-    scenario = scenario_of(make_env_factory(config.env)(1, 0))
+    env_cfg.max_steps = steps  # the mission's length (the scenario truncates there)
+    probe = make_env_factory(env_cfg)(1, 0)
+    scenario = scenario_of(probe)
     if scenario is None:
         raise ConfigError(
-            f"{path}: env {config.env.get('name')!r} is not a cimorl scenario; only scenarios "
+            f"{source}: env {env_cfg.get('name')!r} is not a cimorl scenario; only scenarios "
             "(resource, attack_defend) can be flown over MAVLink"
+        )
+    if path is None and scripted_policy(probe) is None:
+        raise ConfigError(
+            f"{source}: the scenario has no scripted controller (Scenario.scripted_policy)"
         )
     try:
         box = ArenaBox(**{k: tuple(v) if k == "center" else v for k, v in (arena or {}).items()})
@@ -176,16 +199,17 @@ def deploy(
         except MAVLinkStartupError as err:  # nothing is left flying: say it in one paragraph
             raise ConfigError(f"{err}; check the vehicles and the connections") from None
     groups = scenario.group_names
-    sim = make_env_factory(config.env)(1, 0)
+    sim = make_env_factory(env_cfg)(1, 0)
     twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
     twin = _rollout(twin_module, twin_env, td.shape[0], td[0]["state"].unsqueeze(0))
     twin_env.close()
-    gap, replayed = _open_loop(config, td, log, box)
+    gap, replayed = _open_loop(env_cfg, td, log, box)
     periods = torch.tensor(env.periods) if env.periods else torch.zeros(1)
     status = env.status()
     score = {
-        "checkpoint": str(path),
-        "algorithm": config.algo.name,
+        "checkpoint": None if path is None else str(path),
+        "policy": "scripted" if path is None else "checkpoint",
+        "algorithm": label,
         "dry_run": dry_run,
         "steps": td.shape[0],
         "objectives": list(scenario.objective_names),
@@ -206,7 +230,7 @@ def deploy(
     }
     score = to_jsonable(score)
     (out / DEPLOY_FILES["score"]).write_text(json.dumps(score, indent=2))
-    _plot(td, scenario, out / DEPLOY_FILES["trajectories"], config.algo.name, dry_run)
+    _plot(td, scenario, out / DEPLOY_FILES["trajectories"], label, dry_run)
     return score
 
 

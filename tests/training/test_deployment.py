@@ -110,3 +110,52 @@ def test_a_swarm_that_never_answers_is_one_paragraph_and_exit_code_2(
         main()
     assert e.value.code == 2
     assert "no HEARTBEAT within 0.3 s from vehicle 0" in caplog.text
+
+
+#: the resource scenario on three vehicles, as cimorl-train takes it
+RESOURCE = {
+    "name": "resource",
+    "_target_": "cimorl.envs:ResourceAssignmentEnv",
+    "max_steps": 250,
+    "options": {"n_agents": 3, "n_consumers": 2},
+}
+
+
+@pytest.mark.integration
+def test_the_scripted_controller_flies_without_a_checkpoint(tmp_path, monkeypatch, capsys):
+    score = deploy(None, tmp_path / "a", env=RESOURCE, dry_run=True, steps=6)
+    assert (score["policy"], score["algorithm"], score["checkpoint"]) == (
+        "scripted",
+        "scripted",
+        None,
+    )
+    assert score["steps"] == 6 and len(score["flight_return"]) == 4
+    assert score["exchanges_per_step"] is None and score["weight_odes_limited"] == 0
+    assert len(read_flight_log(tmp_path / "a" / "flight.jsonl")["episodes"][0]["steps"]) == 6
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    argv = ["--dry-run", "policy=scripted", "env.options.n_agents=2", "steps=3"]
+    monkeypatch.setattr(sys, "argv", ["cimorl-deploy", *argv, f"out={tmp_path / 'b'}", *quiet])
+    main()
+    assert "3 steps" in capsys.readouterr().out
+    assert json.loads((tmp_path / "b" / "score.json").read_text())["policy"] == "scripted"
+
+
+def test_policy_options_of_the_console_form_are_checked(tmp_path, monkeypatch, caplog):
+    import logging
+
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    for args, message in (
+        ([], "needs checkpoint=PATH"),
+        (["checkpoint=x.pt", "env=attack_defend"], "is for policy=scripted"),
+        (["policy=scripted", "checkpoint=x.pt"], "flies no checkpoint"),
+        (["policy=scripted", "env=pettingzoo"], "is not a cimorl scenario"),
+    ):
+        caplog.clear()
+        argv = ["cimorl-deploy", "--dry-run", *args, f"out={tmp_path / 'x'}", *quiet]
+        monkeypatch.setattr(sys, "argv", argv)
+        with (
+            caplog.at_level(logging.ERROR, logger="cimorl.apps.deploy"),
+            pytest.raises(SystemExit) as e,
+        ):
+            main()
+        assert e.value.code == 2 and message in caplog.text, args
