@@ -147,7 +147,7 @@ def plot_normalised_returns(
     """Bars of the normalised return per objective and method, as the paper's team-size figures.
 
     With ``bounds=(low, high)`` (a run's :class:`~cimorl.training.bounds.ReturnBounds`) the
-    returns are normalised by them, and the lines 0 (``"random policy"``) and 1 (``"best"``)
+    returns are normalised by them, and the lines 0 (``"random policy"``) and 1 (``"upper bound"``)
     are drawn and named; without, they are shifted and scaled to ``[0, 1]`` per objective by the
     smallest and the largest return over all methods and seeds
     (:func:`cimorl.metrics.normalised_returns`), which only compares the methods with each
@@ -249,7 +249,7 @@ def plot_normalised_returns(
     ax.axhline(0.0, color="black", linewidth=0.8)
     if bounds is not None:
         ax.axhline(1.0, color="black", linewidth=0.8, linestyle="--")
-        for level, text in ((0.0, "random policy"), (1.0, "best")):
+        for level, text in ((0.0, "random policy"), (1.0, "upper bound")):
             ax.annotate(
                 text,
                 (1.0, level),
@@ -262,7 +262,7 @@ def plot_normalised_returns(
                 color="0.25",
             )
     ax.set_ylabel(
-        "normalised return" + ("\n(0 random policy, 1 best)" if bounds is not None else "")
+        "normalised return" + ("\n(0 random policy, 1 upper bound)" if bounds is not None else "")
     )
     ax.grid(axis="y", alpha=0.3)
     fig.legend(loc="outside upper center", ncols=min(m, 4), fontsize="small", frameon=False)

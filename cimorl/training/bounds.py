@@ -8,7 +8,7 @@ returns normalised per objective between
 * ``low``: the return of the **uniform-random policy** (a reference a user can reproduce:
   :class:`~cimorl.training.rollouts.UniformRandomPolicy` from the evaluation's initial states,
   with a fixed seed), and
-* ``high``: the scenario's **analytic best** (:meth:`Scenario.return_upper_bound`: 0 for
+* ``high``: the scenario's **analytic upper bound** (:meth:`Scenario.return_upper_bound`: 0 for
   collision and connectivity, every deliverable unit for the deliveries), else the per-step
   reward bound times the episode length, else ``low + 1`` (then the unit is one raw unit;
   where the random policy already reaches ``high``, ``low = high - 1`` instead),
@@ -47,13 +47,13 @@ class ReturnBounds:
 
     Attributes:
         low: ``[K]`` uniform-random policy's return.
-        high: ``[K]`` the best return (see ``sources``).
+        high: ``[K]`` the upper bound of the return (see ``sources``; no policy reaches it).
         low_discounted: ``[K]`` the random policy's discounted return.
-        high_discounted: ``[K]`` the discounted best (the undiscounted bound).
+        high_discounted: ``[K]`` the discounted upper bound (the undiscounted one).
         gamma: the discount of the ``*_discounted`` bounds.
         sources: where each ``high`` comes from: ``"analytic"``, ``"reward bound"`` or
             ``"low + 1"``; ``", reached at random: low = high - 1"`` is appended where the random
-            policy already reaches the best (then ``low`` is one raw unit below it).
+            policy already reaches the upper bound (then ``low`` is one raw unit below it).
         scripted: ``[K]`` the scripted controller's return from the same starts (``None``: the
             scenario has no scripted controller).
         scripted_discounted: ``[K]`` its discounted return.
@@ -94,7 +94,8 @@ class ReturnBounds:
             "gamma": self.gamma,
             "sources": list(self.sources),
             "reference_policy": "uniform random actions in the action box",
-            "high_is": "an upper bound (no policy reaches it)",
+            "low_is": "the uniform-random policy's return: 0 on the normalised scale",
+            "high_is": "the upper bound of the return (no policy reaches it): 1 on the normalised scale",
         }
         if self.scripted is not None:
             out["scripted"] = self.scripted.tolist()
@@ -194,7 +195,7 @@ def compute_bounds(
         return ReturnBounds(
             low, low + 1.0, low_d, low_d + 1.0, gamma, ["low + 1"] * k, **scripted_returns
         )
-    # a best the random policy already reaches (connectivity random agents never break): reaching
+    # an upper bound the random policy already reaches (connectivity random agents never break): reaching
     # it scores 1, one raw unit below it 0, so that the objective neither zeroes the hypervolume
     # (reference point 0) nor hides a policy that does worse than random there
     flat = high - low < _MIN_SPAN

@@ -3,8 +3,8 @@
 The encoders are set-based, so a policy trained with n agents per team acts with any other n
 (:func:`~cimorl.training.load_policy` rebuilds it onto the resized env). For each size, the
 fixed-weight rollouts at the run's evaluation weights give per-objective returns normalised by
-that size's own bounds (0 = the random policy at that size, 1 = the best), and the disconnection
-rate: the share of steps in which some team's communication graph of alive agents is not
+that size's own bounds (0 = the random policy at that size, 1 = the upper bound), and the
+disconnection rate: the share of steps in which some team's communication graph of alive agents is not
 connected. A size the policy cannot take (a network sized by the team, such as MO-MIX's mixer,
 is not needed to act and is not loaded; anything else that does not fit) stops with a
 ``ConfigError`` naming the size.
@@ -118,7 +118,7 @@ def evaluate_team_sizes(
         "disconnection": [r["disconnection"] for r in rows],
         "eval_seed": seed,
         "episodes": episodes,
-        "units": "undiscounted returns, normalised per size (0 = random, 1 = best), mean over w*",
+        "units": "undiscounted returns, normalised per size (0 = random, 1 = upper bound), mean over w*",
     }
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
