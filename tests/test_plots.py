@@ -265,7 +265,7 @@ def test_plot_normalised_returns_ticks_do_not_overlap_and_bars_fit(tmp_path, nam
     ends = _errorbar_ends(ax)
     assert len(ends) == 3 * k and ends.min() > low and ends.max() < high  # never clipped
     assert low < 0.0 < 1.0 < high
-    assert {"random policy", "best"} <= {t.get_text() for t in ax.texts}
+    assert {"random policy", "upper bound"} <= {t.get_text() for t in ax.texts}
 
 
 def test_plot_normalised_returns_no_spread_is_not_a_perfect_score(tmp_path):
