@@ -38,7 +38,7 @@ def _app(cfg: DictConfig) -> None:
             raise ConfigError(f"policy must be checkpoint or scripted, got {cfg.policy!r}")
         if cfg.policy == "checkpoint" and cfg.checkpoint is None:
             raise ConfigError(
-                "cimorl-deploy needs checkpoint=PATH (a cimorl-train checkpoint.pt), or "
+                "checkpoint is required (a cimorl-train checkpoint.pt: checkpoint=PATH), or "
                 "policy=scripted env=... for the scenario's scripted controller"
             )
         if cfg.policy == "checkpoint" and given_env:

@@ -113,8 +113,8 @@ def _check_checkpoint_options(cfg: DictConfig) -> None:
         raise ConfigError(f"policy must be one of {list(POLICIES)}, got {cfg.policy!r}")
     if cfg.checkpoint is None:
         raise ConfigError(
-            "cimorl-eval needs checkpoint=PATH (a cimorl-train checkpoint.pt), or policy=scripted "
-            "env=... for the scenario's scripted controller"
+            "checkpoint is required (a cimorl-train checkpoint.pt: checkpoint=PATH), or "
+            "policy=scripted env=... for the scenario's scripted controller"
         )
     given = [o for o in HydraConfig.get().overrides.task if o.split("=")[0].lstrip("+~") == "env"]
     given += [o for o in HydraConfig.get().overrides.task if o.startswith(("env.", "+env."))]

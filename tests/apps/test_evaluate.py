@@ -265,7 +265,7 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
     for args, message in (
         (["policy=scripted", "env=pettingzoo", "env.max_steps=4"], "has no scripted controller"),
         (["env=attack_defend", "checkpoint=x.pt"], "is for policy=scripted"),
-        ([], "needs checkpoint=PATH"),
+        ([], "checkpoint is required"),
     ):
         caplog.clear()
         monkeypatch.setattr(sys, "argv", ["cimorl-eval", *args, f"out={tmp_path / 'x'}", *quiet])

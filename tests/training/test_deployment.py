@@ -145,7 +145,7 @@ def test_policy_options_of_the_console_form_are_checked(tmp_path, monkeypatch, c
 
     quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
     for args, message in (
-        ([], "needs checkpoint=PATH"),
+        ([], "checkpoint is required"),
         (["checkpoint=x.pt", "env=attack_defend"], "is for policy=scripted"),
         (["policy=scripted", "checkpoint=x.pt"], "flies no checkpoint"),
         (["policy=scripted", "env=pettingzoo"], "is not a cimorl scenario"),
