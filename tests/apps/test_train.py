@@ -183,6 +183,18 @@ def test_the_final_evaluation_compares_initial_and_final_policies_on_its_own_sta
     )
 
 
+def test_a_resume_on_other_final_starts_is_refused(tmp_path):
+    small = ["env.options.n_agents=3", "env.options.n_consumers=2"]
+    stopped = train(
+        make_cfg("experiment.final_eval_episodes=3", "experiment.stop_after=1", *small),
+        tmp_path / "a",
+    )
+    assert stopped == {"stopped_at": 1}
+    resume = f"experiment.resume={tmp_path / 'a' / 'checkpoint.pt'}"
+    with pytest.raises(ConfigError, match=r"initial policy on 3 starts per weight.*=3"):
+        Experiment(make_cfg("experiment.final_eval_episodes=4", resume, *small), tmp_path / "b")
+
+
 def test_checkpoint_from_another_config_is_refused(tmp_path):
     train(make_cfg(), tmp_path / "a")
     cfg = make_cfg("model.features=8", f"experiment.resume={tmp_path / 'a' / 'checkpoint.pt'}")
