@@ -375,7 +375,7 @@ def run_tournament(
     if teams != len(entries):
         raise ConfigError(
             f"the env has {teams} teams ({source}), got {len(entries)} checkpoints: give one "
-            "checkpoint (or scripted entry) per team"
+            "checkpoint per team (or a scripted entry)"
         )
     if team_size is not None:
         env_cfg.options.n_agents = int(team_size)
