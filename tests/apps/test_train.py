@@ -15,7 +15,13 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from cimorl.errors import ConfigError
-from cimorl.training import Experiment, compute_bounds, make_env_factory, train
+from cimorl.training import (
+    Experiment,
+    compute_bounds,
+    evaluate_checkpoint,
+    make_env_factory,
+    train,
+)
 
 CONF = Path(__file__).resolve().parents[2] / "cimorl" / "conf"
 #: every algorithm option (a new YAML in conf/algo is covered without editing this file)
@@ -181,6 +187,10 @@ def test_the_final_evaluation_compares_initial_and_final_policies_on_its_own_sta
     np.testing.assert_allclose(
         summary["vs_scripted"]["scripted_normalised"], expected.scripted_normalised()
     )
+    # cimorl-eval of the checkpoint reproduces the final evaluation on its starts and bounds
+    again = evaluate_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "eval")
+    assert again["eval_episodes"] == 3 and again["bounds_source"].startswith("the run's")
+    assert again["returns"] == final["returns"] and again["bounds"] == summary["bounds"]
 
 
 def test_a_resume_on_other_final_starts_is_refused(tmp_path):
