@@ -79,7 +79,11 @@ class Experiment:
         make_env: ``(num_envs, seed) -> env`` of the config's env.
         base_env: the training env (untransformed), ``env`` with the algorithm's transforms.
         algorithm: the registered algorithm, built for ``base_env``.
-        evaluator: evaluations during training and at the end.
+        evaluator: evaluations during training (``experiment.eval_episodes`` starts per weight).
+        final_evaluator: the initial and the final policy's evaluations on
+            ``experiment.final_eval_episodes`` starts, normalised by bounds of those starts
+            (``evaluator`` itself when the two counts are equal).
+        final_evaluations: ``initial`` and (after :meth:`finish`) ``final`` of ``final_evaluator``.
         state: the loop's counters, history and evaluations.
         logger: the TorchRL logger.
     """
