@@ -629,3 +629,15 @@ def test_measured_region_of_a_short_rollout():
     assert region.span_floor > 0 and region.x1_spread >= 0
     cert = certify(modules, env, region_steps=3)  # measures its own region (a new rollout)
     assert cert.span_floor > 0 and cert.x1_spread >= 0
+
+
+def test_certify_refuses_a_relative_head():
+    """Theorem 2's loop tracks absolute references; a relative head's closed loop is not covered."""
+    from cimorl.envs import ResourceAssignmentEnv
+    from cimorl.modules import make_resource_modules
+    from cimorl.stability import Region, certify
+
+    env = ResourceAssignmentEnv(num_envs=2, seed=0)
+    modules = make_resource_modules(env, head_kwargs={"reference": "relative"})
+    with pytest.raises(ValueError, match="reference is 'relative'"):
+        certify(modules, env, region=Region(span_floor=0.5, x1_spread=0.1))

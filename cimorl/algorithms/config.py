@@ -64,6 +64,10 @@ class ModelConfig:
     share_parameters: bool = MISSING  # groups with the same specs share networks (self-play)
     conditioning: str = MISSING  # how the actor takes its weights: concat | scale
     weights: dict[str, Any] = field(default_factory=dict)  # OpinionDynamicsWeights kwargs
+    # the policy mean: absolute (a point of the box, the paper) | relative (own position + offset)
+    action_reference: str = "absolute"
+    action_reach: float = 0.5  # half-width of the offset with action_reference=relative
+    init_scale: float = 0.5  # the policy's standard deviation at initialisation
 
     def __post_init__(self) -> None:
         check_range("model.features", self.features, 1)
@@ -71,3 +75,14 @@ class ModelConfig:
             check_range("model.hidden", size, 1)
         check_choice("model.normalisation", self.normalisation, ("minmax", "softmax"))
         check_choice("model.conditioning", self.conditioning, ("concat", "scale"))
+        check_choice("model.action_reference", self.action_reference, ("absolute", "relative"))
+        check_range("model.action_reach", self.action_reach, 0.0, low_open=True)
+        check_range("model.init_scale", self.init_scale, 0.0, low_open=True)
+
+    def head_kwargs(self) -> dict[str, Any]:
+        """The ``WeightConditionedHead`` options these keys set."""
+        return {
+            "reference": self.action_reference,
+            "reach": self.action_reach,
+            "init_scale": self.init_scale,
+        }

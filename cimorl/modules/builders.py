@@ -202,6 +202,7 @@ def make_cimorl_modules(
     weights_kwargs: dict[str, Any] | None = None,
     share: CIMORLModules | None = None,
     conditioning: str = "scale",
+    head_kwargs: dict[str, Any] | None = None,
 ) -> CIMORLModules:
     """Assemble one group's modules from an encoder factory (called twice: policy and critic).
 
@@ -219,6 +220,8 @@ def make_cimorl_modules(
         weights_kwargs: more arguments of ``OpinionDynamicsWeights``.
         share: reuse this group's networks (parameter sharing across teams) under ``group``.
         conditioning: how the actor and the critic take their weights (``WeightConditionedHead``).
+        head_kwargs: more arguments of ``WeightConditionedHead`` (``reference``, ``reach``,
+            ``init_scale``, ...).
     """
     if share is not None:
         return share.rekeyed(group, n_agents=n_agents, action_spec=action_spec)
@@ -232,7 +235,12 @@ def make_cimorl_modules(
         encoder=encoder,
         critic_encoder=critic_encoder,
         head=WeightConditionedHead(
-            num_objectives, features, action_dim, hidden, conditioning=conditioning
+            num_objectives,
+            features,
+            action_dim,
+            hidden,
+            conditioning=conditioning,
+            **(head_kwargs or {}),
         ),
         value_head=VectorValueHead(num_objectives, features, hidden, conditioning=conditioning),
         weights=weights,
@@ -278,6 +286,7 @@ def make_modules(
     share_parameters: bool = True,
     encoder: type | None = None,
     conditioning: str = "scale",
+    head_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, CIMORLModules]:
     """CIMORL modules for every group of ``env`` (an untransformed env: its specs give every size).
 
@@ -297,6 +306,8 @@ def make_modules(
         encoder: an encoder class with ``for_env(env, group, features=, hidden=,
             normalisation=)``, overriding the scenario's.
         conditioning: how the actor and the critic take their weights (``WeightConditionedHead``).
+        head_kwargs: more arguments of ``WeightConditionedHead``; ``reference="relative"`` needs
+            a ``position`` leaf in every group's observation.
 
     Examples:
         >>> from cimorl.envs import AttackDefendEnv
@@ -309,6 +320,8 @@ def make_modules(
     built: dict[tuple, CIMORLModules] = {}
     for group in env.full_action_spec.keys():
         action_spec = env.full_action_spec[group, "action"]
+        if (head_kwargs or {}).get("reference", "absolute") == "relative":
+            _check_position(env, group, action_spec.shape[-1])
         signature = _group_signature(env, group)
         first = built.get(signature) if share_parameters else None
         out[group] = make_cimorl_modules(
@@ -326,9 +339,26 @@ def make_modules(
             weights_kwargs=weights_kwargs,
             share=first,
             conditioning=conditioning,
+            head_kwargs=head_kwargs,
         )
         built.setdefault(signature, out[group])
     return out
+
+
+def _check_position(env: EnvBase, group: str, action_dim: int) -> None:
+    """Relative actions read ``(group, "observation", "position")`` [*B, N, d]: it must exist."""
+    obs = env.full_observation_spec[group, "observation"]
+    if not isinstance(obs, Composite) or "position" not in obs.keys():
+        raise ValueError(
+            f"reference='relative' needs a ({group!r}, 'observation', 'position') leaf of size "
+            f"{action_dim} (the agents' own positions), which this env's observation does not "
+            "have; use reference='absolute'"
+        )
+    if obs["position"].shape[-1] != action_dim:
+        raise ValueError(
+            f"({group!r}, 'observation', 'position') has size {obs['position'].shape[-1]}, the "
+            f"action has {action_dim}: relative actions need one position entry per action entry"
+        )
 
 
 def _from_sizes(

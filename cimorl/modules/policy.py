@@ -17,6 +17,12 @@ from cimorl.modules.encoders import mlp
 __all__ = ["VectorValueHead", "WeightConditionedHead", "make_actor", "make_critic"]
 
 
+def _check_reference(reference: str) -> str:
+    if reference not in ("absolute", "relative"):
+        raise ValueError(f"reference must be 'absolute' or 'relative', got {reference!r}")
+    return reference
+
+
 def _check_conditioning(conditioning: str) -> str:
     if conditioning not in ("concat", "scale"):
         raise ValueError(f"conditioning must be 'concat' or 'scale', got {conditioning!r}")
@@ -26,7 +32,11 @@ def _check_conditioning(conditioning: str) -> str:
 class WeightConditionedHead(nn.Module):
     """Gaussian parameters from objective features and weights: ``[f_1..f_K, w] -> MLP -> (μ, σ)``.
 
-    ``μ = bound * tanh(·)`` stays inside the action box; ``σ = softplus(·) + min_scale``. How the
+    ``μ = bound * tanh(·)`` stays inside the action box; ``σ = softplus(·) + min_scale``. With
+    ``reference="relative"`` the head outputs an offset from the agent's own position instead:
+    ``μ = position + reach * tanh(·)``, so that the untrained policy (offsets near 0) holds its
+    place instead of sending every agent to one point (the action is still a position reference;
+    the env clips it to its box). How the
     weights enter (the Appendix: the policy "integrates the sampled weight vector w with the
     extracted objective features"): ``conditioning="concat"`` appends ``w`` to the features;
     ``"scale"`` also multiplies each objective's features by ``K w_k`` (1 at uniform weights), so
@@ -42,6 +52,9 @@ class WeightConditionedHead(nn.Module):
         bound: half-width of the action box the mean is squashed into.
         init_scale: standard deviation at initialisation.
         conditioning: ``"scale"`` (default) or ``"concat"`` (see above).
+        reference: ``"absolute"`` (default, the paper: μ is a point of the box) or
+            ``"relative"`` (μ is the agent's position plus an offset; ``forward`` then needs it).
+        reach: half-width of the offset box with ``reference="relative"``.
     """
 
     def __init__(
@@ -54,8 +67,13 @@ class WeightConditionedHead(nn.Module):
         bound: float = 1.0,
         init_scale: float = 0.5,
         conditioning: str = "scale",
+        reference: str = "absolute",
+        reach: float = 0.5,
     ) -> None:
         super().__init__()
+        if reach <= 0:
+            raise ValueError(f"reach must be > 0, got {reach}")
+        self.reference, self.reach = _check_reference(reference), reach
         if init_scale <= min_scale:
             raise ValueError(f"init_scale ({init_scale}) must exceed min_scale ({min_scale})")
         self.conditioning = _check_conditioning(conditioning)
@@ -69,9 +87,10 @@ class WeightConditionedHead(nn.Module):
             )
 
     def forward(
-        self, features: torch.Tensor, weights: torch.Tensor
+        self, features: torch.Tensor, weights: torch.Tensor, position: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``features`` [*B, N, K, F], ``weights`` [*B, N, K] -> loc, scale [*B, N, d]."""
+        """``features`` [*B, N, K, F], ``weights`` [*B, N, K] (``position`` [*B, N, d] with
+        ``reference="relative"``) -> loc, scale [*B, N, d]."""
         if features.shape[-2:] != (self.num_objectives, self.features):
             raise ValueError(
                 f"features must be [*B, N, {self.num_objectives}, {self.features}], got {list(features.shape)}"
@@ -84,7 +103,16 @@ class WeightConditionedHead(nn.Module):
             features = features * (self.num_objectives * weights).unsqueeze(-1)
         out = self.net(torch.cat([features.flatten(-2), weights], -1))
         loc, scale = out.chunk(2, -1)
-        return self.bound * torch.tanh(loc), F.softplus(scale) + self.min_scale
+        scale = F.softplus(scale) + self.min_scale
+        if self.reference == "absolute":
+            return self.bound * torch.tanh(loc), scale
+        if position is None or position.shape != loc.shape:
+            got = None if position is None else list(position.shape)
+            raise ValueError(
+                f"reference='relative' needs the agents' positions [*B, N, d] = {list(loc.shape)}, "
+                f"got {got}"
+            )
+        return position + self.reach * torch.tanh(loc), scale
 
 
 class VectorValueHead(nn.Module):
@@ -122,6 +150,7 @@ def make_actor(
     weights_key: NestedKey | None = None,
     action_key: NestedKey | None = None,
     return_log_prob: bool = True,
+    position_key: NestedKey | None = None,
 ) -> ProbabilisticActor:
     """The Gaussian head as a TorchRL ``ProbabilisticActor`` on ``(group, ...)`` keys.
 
@@ -129,14 +158,15 @@ def make_actor(
     out ``(group, "loc")``, ``(group, "scale")``, ``(group, "action")`` ``[*B, N, d]`` and
     ``(group, "action_log_prob")`` ``[*B, N]``. The mean lies inside [-1, 1]; samples may not,
     and the envs clip them (the log-probability is that of the unclipped sample, as in PPO
-    implementations that clip in the env).
+    implementations that clip in the env). A head with ``reference="relative"`` also reads
+    ``position_key`` (default ``(group, "observation", "position")``), and its mean may leave
+    [-1, 1] by up to its reach.
     """
     loc, scale = (group, "loc"), (group, "scale")
-    module = TensorDictModule(
-        head,
-        in_keys=[features_key or (group, "features"), weights_key or (group, "weights")],
-        out_keys=[loc, scale],
-    )
+    in_keys = [features_key or (group, "features"), weights_key or (group, "weights")]
+    if getattr(head, "reference", "absolute") == "relative":
+        in_keys.append(position_key or (group, "observation", "position"))
+    module = TensorDictModule(head, in_keys=in_keys, out_keys=[loc, scale])
     action_key = action_key or (group, "action")
     return ProbabilisticActor(
         module,

@@ -239,6 +239,12 @@ def certify(
     if weights is None:
         raise ValueError(f"group {modules.group!r} has no weight predictor: nothing to certify")
     _check_dynamics(weights)
+    if getattr(modules.networks.head, "reference", "absolute") != "absolute":
+        raise ValueError(
+            "certify covers policies whose mean is an absolute position reference (the PD loop "
+            "of Theorem 2); this head's reference is "
+            f"{modules.networks.head.reference!r} (model.action_reference=absolute)"
+        )
     scenario = _scenario_of(env)
     if region is None:
         if not isinstance(env, EnvBase):

@@ -329,9 +329,11 @@ def _head_first_layer(head: WeightConditionedHead) -> tuple[torch.Tensor, torch.
 
 
 def _head_rest(head: WeightConditionedHead) -> float:
-    """Lipschitz constant of the loc half of the head after its first layer (incl. ``bound * tanh``)."""
+    """Lipschitz constant of the loc half of the head after its first layer (incl. ``bound * tanh``,
+    ``reach * tanh`` for a relative head)."""
     action_dim = head.net[-1].out_features // 2
-    return head.bound * mlp_lipschitz(head.net, skip_first=True, out_rows=slice(0, action_dim))
+    scale = head.reach if getattr(head, "reference", "absolute") == "relative" else head.bound
+    return scale * mlp_lipschitz(head.net, skip_first=True, out_rows=slice(0, action_dim))
 
 
 def policy_weight_lipschitz(

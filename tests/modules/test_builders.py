@@ -145,3 +145,51 @@ def test_heads_reject_an_unknown_conditioning():
         WeightConditionedHead(3, features=4, action_dim=2, conditioning="film")
     with pytest.raises(ValueError, match="got 'film'"):
         VectorValueHead(3, features=4, conditioning="film")
+
+
+def test_relative_head_offsets_the_mean_from_the_agents_position():
+    """``reference="relative"``: μ = position + reach tanh(·), so a zero output holds the place."""
+    torch.manual_seed(0)
+    head = WeightConditionedHead(3, features=4, action_dim=2, reference="relative", reach=0.3)
+    features, w = torch.randn(6, 5, 3, 4), torch.full((6, 5, 3), 1 / 3)
+    position = torch.rand(6, 5, 2) * 2 - 1
+    loc, scale = head(features, w, position)
+    offset = loc - position
+    assert offset.abs().max() < 0.3 and offset.abs().max() > 0  # inside the reach, not zero
+    absolute = WeightConditionedHead(3, features=4, action_dim=2, bound=0.3)
+    absolute.load_state_dict(head.state_dict())
+    ref_loc, ref_scale = absolute(features, w)
+    torch.testing.assert_close(offset, ref_loc)  # the same network, shifted by the position
+    torch.testing.assert_close(scale, ref_scale)
+    with torch.no_grad():
+        head.net[-1].weight.zero_()
+        head.net[-1].bias[:2].zero_()
+    torch.testing.assert_close(head(features, w, position)[0], position)
+    with pytest.raises(
+        ValueError, match=r"needs the agents' positions \[\*B, N, d\] = \[6, 5, 2\], got None"
+    ):
+        head(features, w)
+    with pytest.raises(ValueError, match="reference must be 'absolute' or 'relative'"):
+        WeightConditionedHead(3, features=4, action_dim=2, reference="delta")
+    with pytest.raises(ValueError, match="reach must be > 0"):
+        WeightConditionedHead(3, features=4, action_dim=2, reference="relative", reach=0.0)
+
+
+def test_relative_actor_reads_the_observed_position():
+    torch.manual_seed(0)
+    env = ResourceAssignmentEnv(num_envs=3, seed=0, max_steps=4)
+    m = make_resource_modules(env, head_kwargs={"reference": "relative", "reach": 0.2})
+    assert ("agents", "observation", "position") in m.actor.in_keys
+    env = TransformedEnv(env, m.env_transforms())
+    td = env.rollout(3, m.policy)
+    pos = td["agents", "observation", "position"]
+    assert ((td["agents", "loc"] - pos).abs() < 0.2).all()
+
+
+def test_relative_actions_refuse_an_env_without_positions():
+    from cimorl.envs import MOPettingZooWrapper, ResourceAssignmentParallelEnv
+    from cimorl.modules import make_modules
+
+    env = MOPettingZooWrapper(ResourceAssignmentParallelEnv(), seed=0)  # one flat Box
+    with pytest.raises(ValueError, match=r"needs a \('agents', 'observation', 'position'\) leaf"):
+        make_modules(env, head_kwargs={"reference": "relative"})

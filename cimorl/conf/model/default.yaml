@@ -15,3 +15,8 @@ conditioning: scale
 # update is ~2x faster and the ODE still converges within a few env steps (docs/weights.md)
 weights:
   substeps: 1
+# the policy's mean: absolute (a point of the arena box, the paper) or relative (the agent's own
+# position plus an offset of half-width action_reach: the untrained policy holds its place)
+action_reference: absolute
+action_reach: 0.5
+init_scale: 0.5  # the policy's standard deviation at initialisation
