@@ -3,7 +3,8 @@
 The expert (``cimorl.experts``: MOMPPI or MONTS) plans from the privileged ``"state"`` of every
 collected frame in the algorithm's ``prepare``; the loss's expert term (Eq. (12), blended by α*
 decaying 1 -> 0) pulls the policy toward the expert's Gaussian. YAMLs: ``algo=cimorl_mppi``,
-``algo=cimorl_ts``, ``algo=momappo_ts``.
+``algo=cimorl_ts``, ``algo=momappo_ts``; ``algo=cimorl_guided`` starts from the scenario's
+scripted controller instead (``expert.kind: scripted``, ``expert_schedule: guide``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from cimorl.algorithms.config import check_choice, check_range
 from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig
 from cimorl.algorithms.registry import register
 from cimorl.errors import ConfigError
-from cimorl.experts import MOMPPI, MONTS, ExpertPolicy, Planner
+from cimorl.experts import MOMPPI, MONTS, ExpertPolicy, Planner, ScriptedExpert
 
 __all__ = [
     "CIMORLExpert",
@@ -36,7 +37,7 @@ __all__ = [
 class ExpertConfig:
     """The expert of an expert-trained algorithm (``algo.expert.*``)."""
 
-    kind: str = MISSING  # mppi (MOMPPI, Alg. 2) | monts (MONTS, Alg. 1)
+    kind: str = MISSING  # mppi (MOMPPI, Alg. 2) | monts (MONTS, Alg. 1) | scripted (the script)
     samples: int = MISSING  # T: MPPI samples / MONTS simulations per state (the paper: 2000)
     horizon: int = MISSING  # D: imagined steps (the paper: 25)
     temperature: float = MISSING  # MPPI: lambda of softmax(-V_max / lambda), deviation units
@@ -45,11 +46,13 @@ class ExpertConfig:
     std_floor: float = MISSING  # smallest expert_scale
     risk: float = MISSING  # p of the risk-sensitive V_max (several groups only; the paper: 0.5)
     max_states: int = MISSING  # imagined states (MPPI) / tree nodes (MONTS) in memory at most
+    std: float = 0.1  # scripted: the expert's standard deviation (expert_scale)
 
     def check(self) -> None:
         """A ``ValueError`` naming the first bad field (called by the algorithm's config: the
         schema builds this dataclass with every field still missing)."""
-        check_choice("algo.expert.kind", self.kind, ("mppi", "monts"))
+        check_choice("algo.expert.kind", self.kind, ("mppi", "monts", "scripted"))
+        check_range("algo.expert.std", self.std, 0.0, low_open=True)
         check_range("algo.expert.samples", self.samples, 1)
         check_range("algo.expert.horizon", self.horizon, 1)
         check_range("algo.expert.temperature", self.temperature, 0.0, low_open=True)
@@ -78,6 +81,14 @@ def build_expert(
     common = dict(
         gamma=gamma, std_floor=config.std_floor, max_states=config.max_states, risk=config.risk
     )
+    if config.kind == "scripted":
+        if scenario.scripted_policy() is None:
+            raise ConfigError(
+                f"algo.expert.kind=scripted: {type(scenario).__name__} has no scripted controller"
+            )
+        return ScriptedExpert(
+            scenario, policies, archive, gamma, std=config.std, max_states=config.max_states
+        )
     if config.kind == "mppi":
         return MOMPPI(
             scenario,

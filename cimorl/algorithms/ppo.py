@@ -56,6 +56,11 @@ class PPOConfig(AlgorithmConfig):
     critic_coeff: float = MISSING
     expert_coeff: float = MISSING
     use_expert: bool = MISSING  # the batch must carry expert_loc / expert_scale
+    # alpha* (the PPO term's share; the expert's is 1 - alpha*) over the run: distil (the paper,
+    # Eq. (12): 1 -> 0, the policy ends on the expert) | guide (0 -> 1 over the first
+    # guide_fraction of the run, then PPO alone: the policy starts from the expert)
+    expert_schedule: str = "distil"
+    guide_fraction: float = 0.5
     normalize_advantage: bool = MISSING
     loss_critic_type: str = MISSING  # l2 | l1 | smooth_l1
     # Pareto archive
@@ -77,6 +82,8 @@ class PPOConfig(AlgorithmConfig):
         for name in ("entropy_coeff", "critic_coeff", "expert_coeff"):
             check_range(f"algo.{name}", getattr(self, name), 0.0)
         check_choice("algo.loss_critic_type", self.loss_critic_type, ("l2", "l1", "smooth_l1"))
+        check_choice("algo.expert_schedule", self.expert_schedule, ("distil", "guide"))
+        check_range("algo.guide_fraction", self.guide_fraction, 0.0, 1.0, low_open=True)
         check_choice("algo.archive_source", self.archive_source, ("value", "value_target"))
         check_range("algo.archive_points", self.archive_points, 1)
         check_range("algo.archive_capacity", self.archive_capacity, 1)
@@ -267,9 +274,13 @@ class PPOAlgorithm(Algorithm):
         c = self.config
         with torch.no_grad():
             self.prepare(batch)
-        if c.use_expert:  # alpha* of Eq. (12): 1 -> 0 over the run (no expert: PPO alone, 1)
+        if c.use_expert:  # alpha* of Eq. (12) (no expert: PPO alone, 1)
+            last = max(1, self.total_iterations - 1)
             for loss in self.losses.values():
-                loss.anneal_alpha(self.iteration, max(1, self.total_iterations - 1))
+                if c.expert_schedule == "distil":  # 1 -> 0 over the run
+                    loss.anneal_alpha(self.iteration, last)
+                else:  # guide: 0 -> 1 over the first guide_fraction of the run
+                    loss.set_alpha(min(1.0, self.iteration / max(1.0, c.guide_fraction * last)))
         data = batch.reshape(-1)
         sums: dict[str, float] = {}
         count = 0

@@ -6,6 +6,7 @@ from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.experts.actor import ExpertActor
 from cimorl.experts.momppi import MOMPPI, weighted_gaussian
 from cimorl.experts.monts import MONTS
+from cimorl.experts.scripted import ScriptedExpert
 from cimorl.experts.tree import SearchTree
 
 __all__ = [
@@ -14,6 +15,7 @@ __all__ = [
     "ExpertActor",
     "ExpertPolicy",
     "Planner",
+    "ScriptedExpert",
     "SearchTree",
     "weighted_gaussian",
 ]

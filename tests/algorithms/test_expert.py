@@ -7,9 +7,10 @@ import torch
 from _common import make_cfg
 from test_ppo_family import build, collect
 
+from cimorl._utils import scenario_of
 from cimorl.algorithms import CIMORLExpert, MOMAPPOExpert
 from cimorl.errors import ConfigError
-from cimorl.experts import MOMPPI, MONTS
+from cimorl.experts import MOMPPI, MONTS, ScriptedExpert
 
 KINDS = {
     "cimorl_mppi": (CIMORLExpert, MOMPPI),
@@ -63,7 +64,9 @@ def test_an_env_without_pure_dynamics_is_refused():
 def test_the_expert_cannot_be_switched_off_or_misconfigured(name):
     with pytest.raises(ConfigError, match="use_expert must be true"):
         build(f"algo={name}", "algo.use_expert=false")
-    with pytest.raises(ConfigError, match=r"algo.expert.kind must be one of \['mppi', 'monts'\]"):
+    with pytest.raises(
+        ConfigError, match=r"algo.expert.kind must be one of \['mppi', 'monts', 'scripted'\]"
+    ):
         build(f"algo={name}", "algo.expert.kind=cem")
     with pytest.raises(ConfigError, match=r"algo.expert.c must be \[c1, c2, c3\]"):
         build(f"algo={name}", "algo.expert.c=[1.0]")
@@ -109,3 +112,22 @@ def test_a_multi_process_collector_trains_with_the_expert(tmp_path):
     rows = (tmp_path / "metrics.csv").read_text().splitlines()
     header = rows[0].split(",")
     assert "loss_expert" in header
+
+
+def test_guided_training_starts_on_the_script_and_hands_over_to_ppo():
+    """``algo=cimorl_guided``: expert_loc is the scripted action; alpha* goes 0 -> 1 (guide)."""
+    cfg, env, algo = build("algo=cimorl_guided", "algo.guide_fraction=0.5")
+    assert isinstance(algo, CIMORLExpert) and isinstance(algo.expert, ScriptedExpert)
+    batch = collect(env, algo)
+    with torch.no_grad():
+        algo.prepare(batch)
+    script = scenario_of(env).scripted_policy()
+    acted = script(batch.select(("agents", "observation")).clone())
+    torch.testing.assert_close(batch["agents", "expert_loc"], acted["agents", "action"])
+    assert (batch["agents", "expert_scale"] == cfg.algo.expert.std).all()
+    alphas = []
+    for _ in range(3):  # 3 iterations: alpha* = 0, then 1 from iteration 1 = 0.5 * 2 on
+        out = algo.update(collect(env, algo))
+        alphas.append(float(algo.losses["agents"].alpha))
+        assert (out["loss_expert"] > 0) == (alphas[-1] < 1)
+    assert alphas == [0.0, 1.0, 1.0]

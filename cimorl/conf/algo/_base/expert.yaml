@@ -9,3 +9,4 @@ std_floor: 0.05
 # p of the risk-sensitive V_max with several teams (Appendix, attacker-defender)
 risk: 0.5
 max_states: 65536
+std: 0.1  # scripted: the expert's standard deviation

@@ -12,6 +12,9 @@ entropy_coeff: 0.02
 critic_coeff: 1.0
 expert_coeff: 1.0
 use_expert: false  # true: every batch must carry expert_loc / expert_scale
+# alpha* over the run: distil (Eq. (12), 1 -> 0) | guide (0 -> 1 over the first guide_fraction)
+expert_schedule: distil
+guide_fraction: 0.5
 normalize_advantage: true
 loss_critic_type: l2
 num_eval_weights: 500  # |w*|

@@ -1,0 +1,89 @@
+"""The scenario's scripted controller as an expert: a guide to start PPO from, not a planner.
+
+:class:`ScriptedExpert` answers the experts' call (``{g: {"expert_loc", "expert_scale"}}`` for
+every privileged state) with the scenario's scripted controller
+(:meth:`~cimorl.envs.Scenario.scripted_policy`, decentralised: each agent's own observation)
+and a fixed standard deviation. Trained with ``algo.expert_schedule=guide`` the expert term
+comes first and PPO takes over (``algo=cimorl_guided``): the policy starts from the script's safe,
+delivering behaviour and the weights then move it away where they pay (docs/experts.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from cimorl.experts._base import ExpertPolicy, Planner
+from cimorl.objectives.pareto import ParetoArchive
+
+__all__ = ["ScriptedExpert"]
+
+
+class ScriptedExpert(Planner):
+    """``expert_loc`` = the scripted controller's action, ``expert_scale`` = ``std`` (per agent).
+
+    Args:
+        scenario: a scenario whose :meth:`scripted_policy` is not ``None``.
+        policies: one :class:`ExpertPolicy` per group (checked like every planner's; unused: the
+            script does not read the networks).
+        archive: the Pareto archive (unused: the script does not score plans).
+        gamma: discount (unused; checked like every planner's).
+        std: the expert's standard deviation, ``> 0``.
+        max_states: states scripted per call at most (chunks, as every planner).
+
+    Examples:
+        >>> from cimorl.envs import ResourceAssignmentScenario
+        >>> from cimorl.objectives import ParetoArchive
+        >>> scenario = ResourceAssignmentScenario()
+        >>> expert = ScriptedExpert(scenario, {"agents": None}, ParetoArchive(6), 0.99)
+        >>> state = scenario.reset((3,), torch.Generator().manual_seed(0))
+        >>> out = expert(state, {"agents": torch.full((3, 5, 6), 1 / 6)})
+        >>> out["agents", "expert_loc"].shape, round(float(out["agents", "expert_scale"].max()), 6)
+        (torch.Size([3, 5, 2]), 0.1)
+    """
+
+    name = "ScriptedExpert"
+
+    def __init__(
+        self,
+        scenario,
+        policies: Mapping[str, ExpertPolicy | None],
+        archive: ParetoArchive,
+        gamma: float = 0.99,
+        *,
+        std: float = 0.1,
+        max_states: int = 1 << 16,
+        risk: float = 0.5,
+    ) -> None:
+        super().__init__(scenario, policies, archive, gamma, risk)
+        script = scenario.scripted_policy()
+        if script is None:
+            raise ValueError(
+                f"{self.name}: {type(scenario).__name__} has no scripted controller "
+                "(Scenario.scripted_policy() returned None)"
+            )
+        if not std > 0.0:  # also rejects NaN
+            raise ValueError(f"{self.name}: std must be > 0, got {std}")
+        self.script, self.std = script, float(std)
+        self.max_states = self._check_int("max_states", max_states)
+        self.per_env = 1
+
+    def _plan(self, state: TensorDictBase, weights: dict[str, torch.Tensor]) -> TensorDict:
+        """:meth:`__call__` on a flat batch ``[E]``: one scripted step of every env."""
+        obs = self.scenario.observe(state)  # {g: [E, N] observation}
+        td = TensorDict(
+            {g: TensorDict({"observation": obs[g]}, batch_size=obs[g].batch_size) for g in obs},
+            batch_size=state.batch_size,
+            device=state.device,
+        )
+        acted = self.script(td)
+        out = {}
+        for g in self.groups:
+            loc = acted[g, "action"]  # [E, N, dim]
+            out[g] = TensorDict(
+                {"expert_loc": loc, "expert_scale": torch.full_like(loc, self.std)},
+                batch_size=loc.shape[:2],
+            )
+        return TensorDict(out, batch_size=state.batch_size, device=state.device)
