@@ -63,6 +63,9 @@ class ModelConfig:
     normalisation: str = MISSING  # minmax | softmax
     share_parameters: bool = MISSING  # groups with the same specs share networks (self-play)
     conditioning: str = MISSING  # how the actor takes its weights: concat | scale
+    # deepsets (the paper's encoders) | lean (one layer per set and objective); a default, so
+    # checkpoints written before the choice existed rebuild the encoder they were trained with
+    encoder: str = "deepsets"
     weights: dict[str, Any] = field(default_factory=dict)  # OpinionDynamicsWeights kwargs
 
     def __post_init__(self) -> None:
@@ -71,3 +74,4 @@ class ModelConfig:
             check_range("model.hidden", size, 1)
         check_choice("model.normalisation", self.normalisation, ("minmax", "softmax"))
         check_choice("model.conditioning", self.conditioning, ("concat", "scale"))
+        check_choice("model.encoder", self.encoder, ("deepsets", "lean"))

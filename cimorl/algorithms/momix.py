@@ -173,6 +173,7 @@ class MOMIX(Algorithm):
             conditioning=model.conditioning,
             embed_dim=c.mixing_embed_dim,
             share_parameters=model.share_parameters,
+            encoder_kind=model.encoder,
         )
         ks = {m.num_objectives for m in self.modules.values()}
         if len(ks) != 1:

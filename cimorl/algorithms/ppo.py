@@ -130,6 +130,7 @@ class PPOAlgorithm(Algorithm):
             weights_kwargs=dict(model.weights),
             share_parameters=model.share_parameters,
             conditioning=model.conditioning,
+            encoder_kind=model.encoder,
         )
         k = {m.num_objectives for m in self.modules.values()}
         if len(k) != 1:

@@ -1,9 +1,12 @@
 """TensorDict modules of CIMORL: encoders, the weight predictor, policy, critic and builders."""
 
 from cimorl.modules.builders import (
+    ENCODER_KINDS,
+    LEAN_ENCODERS,
     AgentNetworks,
     CIMORLModules,
     encoder_class,
+    encoder_variant,
     make_attack_defend_modules,
     make_cimorl_modules,
     make_flat_modules,
@@ -14,6 +17,8 @@ from cimorl.modules.encoders import (
     AttackDefendEncoder,
     DeepSet,
     FlatEncoder,
+    LeanAttackDefendEncoder,
+    LeanResourceEncoder,
     ResourceEncoder,
     normalise_embedding,
 )
@@ -22,16 +27,21 @@ from cimorl.modules.sampler import make_weight_sampler
 from cimorl.modules.weights import OpinionDynamicsWeights
 
 __all__ = [
+    "ENCODER_KINDS",
+    "LEAN_ENCODERS",
     "AgentNetworks",
     "AttackDefendEncoder",
     "CIMORLModules",
     "DeepSet",
     "FlatEncoder",
+    "LeanAttackDefendEncoder",
+    "LeanResourceEncoder",
     "OpinionDynamicsWeights",
     "ResourceEncoder",
     "VectorValueHead",
     "WeightConditionedHead",
     "encoder_class",
+    "encoder_variant",
     "make_actor",
     "make_attack_defend_modules",
     "make_cimorl_modules",

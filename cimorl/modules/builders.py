@@ -26,6 +26,8 @@ from cimorl._utils import group_key, locate, scenario_of
 from cimorl.modules.encoders import (
     AttackDefendEncoder,
     FlatEncoder,
+    LeanAttackDefendEncoder,
+    LeanResourceEncoder,
     Normalisation,
     ResourceEncoder,
 )
@@ -34,9 +36,12 @@ from cimorl.modules.sampler import make_weight_sampler
 from cimorl.modules.weights import OpinionDynamicsWeights
 
 __all__ = [
+    "ENCODER_KINDS",
+    "LEAN_ENCODERS",
     "AgentNetworks",
     "CIMORLModules",
     "encoder_class",
+    "encoder_variant",
     "make_attack_defend_modules",
     "make_cimorl_modules",
     "make_flat_modules",
@@ -246,10 +251,42 @@ def make_cimorl_modules(
     )
 
 
-def encoder_class(env: EnvBase) -> type:
-    """The encoder an env's scenario names (``Scenario.encoder``), else :class:`FlatEncoder`."""
+#: the values of ``model.encoder``: the paper's DeepSets encoders, or their lean variants
+ENCODER_KINDS = ("deepsets", "lean")
+#: a scenario's (DeepSets) encoder -> its lean variant; a new scenario's lean encoder goes here
+LEAN_ENCODERS: dict[type, type] = {
+    ResourceEncoder: LeanResourceEncoder,
+    AttackDefendEncoder: LeanAttackDefendEncoder,
+}
+
+
+def encoder_variant(cls: type, kind: str = "deepsets") -> type:
+    """The ``kind`` (``model.encoder``) of encoder class ``cls``: ``cls`` itself, or its lean variant.
+
+    A ``FlatEncoder`` (one MLP, no sets) and a lean encoder are their own lean variant; any
+    other encoder without an entry in :data:`LEAN_ENCODERS` is a ``ValueError`` naming it.
+
+    Examples:
+        >>> encoder_variant(ResourceEncoder, "lean").__name__
+        'LeanResourceEncoder'
+    """
+    if kind not in ENCODER_KINDS:
+        raise ValueError(f"model.encoder must be one of {list(ENCODER_KINDS)}, got {kind!r}")
+    if kind == "deepsets" or cls in LEAN_ENCODERS.values() or issubclass(cls, FlatEncoder):
+        return cls
+    if cls not in LEAN_ENCODERS:
+        raise ValueError(
+            f"model.encoder=lean: encoder {cls.__name__} has no lean variant (known: "
+            f"{sorted(c.__name__ for c in LEAN_ENCODERS)}); add one to "
+            "cimorl.modules.builders.LEAN_ENCODERS or use model.encoder=deepsets"
+        )
+    return LEAN_ENCODERS[cls]
+
+
+def encoder_class(env: EnvBase, kind: str = "deepsets") -> type:
+    """The encoder an env's scenario names (``Scenario.encoder``, else :class:`FlatEncoder`), of ``kind``."""
     path = getattr(scenario_of(env), "encoder", None)
-    return FlatEncoder if path is None else locate(path)
+    return encoder_variant(FlatEncoder if path is None else locate(path), kind)
 
 
 def _group_signature(env: EnvBase, group: str) -> tuple:
@@ -278,6 +315,7 @@ def make_modules(
     share_parameters: bool = True,
     encoder: type | None = None,
     conditioning: str = "scale",
+    encoder_kind: str = "deepsets",
 ) -> dict[str, CIMORLModules]:
     """CIMORL modules for every group of ``env`` (an untransformed env: its specs give every size).
 
@@ -297,6 +335,8 @@ def make_modules(
         encoder: an encoder class with ``for_env(env, group, features=, hidden=,
             normalisation=)``, overriding the scenario's.
         conditioning: how the actor and the critic take their weights (``WeightConditionedHead``).
+        encoder_kind: ``"deepsets"`` or ``"lean"`` (``model.encoder``, :func:`encoder_variant`
+            of the encoder class).
 
     Examples:
         >>> from cimorl.envs import AttackDefendEnv
@@ -304,7 +344,7 @@ def make_modules(
         >>> list(modules), modules["team_0"].networks is modules["team_2"].networks
         (['team_0', 'team_1', 'team_2'], True)
     """
-    cls = encoder or encoder_class(env)
+    cls = encoder_variant(encoder or encoder_class(env), encoder_kind)
     out: dict[str, CIMORLModules] = {}
     built: dict[tuple, CIMORLModules] = {}
     for group in env.full_action_spec.keys():
@@ -340,9 +380,11 @@ def _from_sizes(
     features: int = 32,
     hidden: Sequence[int] = (32, 32),
     normalisation: Normalisation = "minmax",
+    encoder_kind: str = "deepsets",
     **kwargs: Any,
 ) -> CIMORLModules:
     """One group's modules from sizes alone (no env): ``encoder_cls(dim, features, hidden, ...)``."""
+    encoder_cls = encoder_variant(encoder_cls, encoder_kind)
     return make_cimorl_modules(
         lambda: encoder_cls(dim, features, hidden, normalisation),
         n_agents=n_agents,
@@ -365,8 +407,8 @@ def make_resource_modules(
     """CIMORL modules for the multi-resource assignment scenario (K = n_consumers + 2).
 
     Sizes come from ``env`` (a ``ResourceAssignmentEnv``: :func:`make_modules`, whose keyword
-    options ``features``, ``hidden``, ``normalisation``, ``mode``, ``weights_kwargs`` are
-    accepted) or from the keyword arguments.
+    options ``features``, ``hidden``, ``normalisation``, ``mode``, ``weights_kwargs``,
+    ``encoder_kind`` are accepted) or from the keyword arguments.
 
     Examples:
         >>> from cimorl.envs import ResourceAssignmentEnv

@@ -1,4 +1,9 @@
-"""Permutation-invariant DeepSets encoders (paper Appendix): observation sets -> objective features.
+"""Permutation-invariant set encoders: observation sets -> objective features.
+
+``model.encoder`` picks one of two per scenario: ``deepsets``, the paper's Appendix encoder
+(:class:`ResourceEncoder`, :class:`AttackDefendEncoder`), or ``lean``
+(:class:`LeanResourceEncoder`, :class:`LeanAttackDefendEncoder`), the same layout with one
+``Linear + tanh`` per set element and per objective and no readout MLP, ~15x fewer FLOPs.
 
 Each scenario encoder turns one agent's observation (a nested TensorDict of masked sets) into
 objective-specific features ``[*B, N, K, F]`` and the preference embedding Ξ ``[*B, N, K]``
@@ -28,6 +33,8 @@ __all__ = [
     "AttackDefendEncoder",
     "DeepSet",
     "FlatEncoder",
+    "LeanAttackDefendEncoder",
+    "LeanResourceEncoder",
     "ObjectiveHead",
     "ResourceEncoder",
     "mlp",
@@ -76,12 +83,22 @@ class DeepSet(nn.Module):
         in_features: D, the size of one set element.
         out_features: F.
         hidden: hidden sizes of φ1 and φ2.
+        readout: with ``False`` there is no φ2 (``Φ = Σ_j m_j φ1(x_j)``): when the next layer
+            is linear, a linear-ended φ2 only adds FLOPs (the lean encoders).
     """
 
-    def __init__(self, in_features: int, out_features: int = 32, hidden: Sequence[int] = (32, 32)):
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int = 32,
+        hidden: Sequence[int] = (32, 32),
+        readout: bool = True,
+    ):
         super().__init__()
+        self.out_features = out_features
         self.phi1 = mlp(in_features, out_features, hidden, out_activation=True)
-        self.phi2 = mlp(out_features, out_features, hidden)
+        # an empty Sequential is the identity
+        self.phi2 = mlp(out_features, out_features, hidden) if readout else nn.Sequential()
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         h = self.phi1(x)  # [..., M, F]
@@ -91,15 +108,37 @@ class DeepSet(nn.Module):
 
 
 class ObjectiveHead(nn.Module):
-    """The MLP ``g`` of one objective role: inputs [..., K_g, D] -> features [..., K_g, F], scores [..., K_g]."""
+    """The MLP ``g`` of one objective role: inputs [..., K_g, D] -> features [..., K_g, F], scores [..., K_g].
+
+    ``forward(rows, shared)`` computes ``g([rows_k, shared])`` for every row k with the first
+    layer split by columns: the part of the input shared by all K_g rows (an agent's own state)
+    is multiplied once, not K_g times; the parameters and the result (up to float rounding)
+    are those of ``g`` on the concatenation.
+    """
 
     def __init__(self, in_features: int, features: int = 32, hidden: Sequence[int] = (32, 32)):
         super().__init__()
         self.g = mlp(in_features, features, hidden, out_activation=True)
         self.score = nn.Linear(features, 1)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        f = self.g(x)
+    def forward(
+        self,
+        x: torch.Tensor,  # [..., K_g, D_rows]
+        shared: torch.Tensor | None = None,  # [..., D - D_rows], the same for every row
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if shared is None:
+            f = self.g(x)
+        else:
+            first: nn.Linear = self.g[0]
+            cols = x.shape[-1]
+            if cols + shared.shape[-1] != first.in_features:
+                raise ValueError(
+                    f"ObjectiveHead expects {first.in_features} input columns, got "
+                    f"{cols} per row + {shared.shape[-1]} shared"
+                )
+            own = nn.functional.linear(shared, first.weight[:, cols:], first.bias)  # [..., H]
+            h = nn.functional.linear(x, first.weight[:, :cols]) + own.unsqueeze(-2)
+            f = self.g[1:](h)  # [..., K_g, F]
         return f, self.score(f).squeeze(-1)
 
 
@@ -172,6 +211,10 @@ class ResourceEncoder(_ObjectiveEncoder):
         features: F, the size of every feature vector.
         hidden: hidden sizes of every MLP (the paper: [32, 32], tanh).
         normalisation: how scores become Ξ (``"minmax"`` as in the paper, or ``"softmax"``).
+        set_features: the size of each set's Φ (default F).
+        set_hidden, head_hidden: hidden sizes of the sets' φ1/φ2 and of the objectives' ``g``
+            (default ``hidden``).
+        readout: ``False`` drops every φ2 (:class:`DeepSet`).
 
     Examples:
         >>> from cimorl.envs import ResourceAssignmentEnv
@@ -197,14 +240,22 @@ class ResourceEncoder(_ObjectiveEncoder):
         features: int = 32,
         hidden: Sequence[int] = (32, 32),
         normalisation: Normalisation = "minmax",
+        *,
+        set_features: int | None = None,
+        set_hidden: Sequence[int] | None = None,
+        head_hidden: Sequence[int] | None = None,
+        readout: bool = True,
     ) -> None:
         super().__init__(normalisation)
         f = features
-        self.teammates = DeepSet(dim, f, hidden)
-        self.resources = DeepSet(1, f, hidden)
-        self.deliver = ObjectiveHead(dim + f + 2 * dim + f, f, hidden)
-        self.collision = ObjectiveHead(2 * dim + f, f, hidden)
-        self.connectivity = ObjectiveHead(2 * dim + f, f, hidden)
+        fs = f if set_features is None else set_features  # the sets' Φ size
+        sh = hidden if set_hidden is None else set_hidden
+        hh = hidden if head_hidden is None else head_hidden
+        self.teammates = DeepSet(dim, fs, sh, readout)
+        self.resources = DeepSet(1, fs, sh, readout)
+        self.deliver = ObjectiveHead(dim + fs + 2 * dim + fs, f, hh)
+        self.collision = ObjectiveHead(2 * dim + fs, f, hh)
+        self.connectivity = ObjectiveHead(2 * dim + fs, f, hh)
 
     def forward(
         self,
@@ -215,15 +266,50 @@ class ResourceEncoder(_ObjectiveEncoder):
         mate_rel: torch.Tensor,  # [*B, N, N-1, d]
         mate_mask: torch.Tensor,  # [*B, N, N-1]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        k = consumer_rel.shape[-2]
-        phi_s = self.teammates(mate_rel, mate_mask)  # [*B, N, F]
-        phi_k = self.resources(resources.unsqueeze(-1))  # [*B, N, K, F]
-        own = torch.cat([velocity, position, phi_s], -1)  # [*B, N, 2d + F]
-        deliver_in = torch.cat(
-            [consumer_rel, phi_k, own.unsqueeze(-2).expand(*own.shape[:-1], k, -1)], -1
-        )
+        phi_s = self.teammates(mate_rel, mate_mask)  # [*B, N, Fs]
+        phi_k = self.resources(resources.unsqueeze(-1))  # [*B, N, K, Fs]
+        own = torch.cat([velocity, position, phi_s], -1)  # [*B, N, 2d + Fs]
+        # g_deliver([p_i - ds_k, Φ_k, own]) for every k, own multiplied once
+        deliver = self.deliver(torch.cat([consumer_rel, phi_k], -1), own)
         own = own.unsqueeze(-2)
-        return self._finish([self.deliver(deliver_in), self.collision(own), self.connectivity(own)])
+        return self._finish([deliver, self.collision(own), self.connectivity(own)])
+
+
+class LeanResourceEncoder(ResourceEncoder):
+    """The lean encoder of the resource scenario: :class:`ResourceEncoder`'s layout, one layer each.
+
+    ``Φ_s = Σ_j m_j tanh(A rel_j + a)`` and ``Φ_k = Σ_types tanh(b x + c)`` of ``set_features``
+    (no φ2: the heads' first layer is linear), and every objective's ``g`` is one
+    ``Linear + tanh`` to F features. Per agent it costs ~4.7k multiply-adds and ~450 tanh
+    against ~72k and ~2.4k for the paper's sizes; it keeps the invariances (teammates and
+    resource types are summed, consumers are rows of one shared ``g``) and the masking.
+
+    Args:
+        dim, features, normalisation: as :class:`ResourceEncoder`.
+        hidden: accepted so every encoder has one signature; the lean encoder has no hidden
+            layers (``model.hidden`` still sizes the actor and critic heads).
+        set_features: the size of each set's Φ.
+    """
+
+    def __init__(
+        self,
+        dim: int = 2,
+        features: int = 32,
+        hidden: Sequence[int] = (32, 32),
+        normalisation: Normalisation = "minmax",
+        *,
+        set_features: int = 16,
+    ) -> None:
+        super().__init__(
+            dim,
+            features,
+            hidden,
+            normalisation,
+            set_features=set_features,
+            set_hidden=(),
+            head_hidden=(),
+            readout=False,
+        )
 
 
 class AttackDefendEncoder(_ObjectiveEncoder):
@@ -240,6 +326,10 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         features: F.
         hidden: hidden sizes of every MLP.
         normalisation: ``"minmax"`` or ``"softmax"``.
+        set_features: the size of each set's Φ (default F).
+        set_hidden, head_hidden: hidden sizes of the sets' φ1/φ2 and of the objectives' ``g``
+            (default ``hidden``).
+        readout: ``False`` drops every φ2 (:class:`DeepSet`).
     """
 
     observation_keys = (
@@ -258,14 +348,22 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         features: int = 32,
         hidden: Sequence[int] = (32, 32),
         normalisation: Normalisation = "minmax",
+        *,
+        set_features: int | None = None,
+        set_hidden: Sequence[int] | None = None,
+        head_hidden: Sequence[int] | None = None,
+        readout: bool = True,
     ) -> None:
         super().__init__(normalisation)
         f = features
-        self.teammates = DeepSet(dim, f, hidden)
-        self.opponent_team = DeepSet(dim, f, hidden)
-        self.all_opponents = DeepSet(dim, f, hidden)
-        self.attack = ObjectiveHead(dim + f + 2 * dim + f, f, hidden)
-        self.defend = ObjectiveHead(dim + f + 2 * dim + f, f, hidden)
+        fs = f if set_features is None else set_features  # the sets' Φ size
+        sh = hidden if set_hidden is None else set_hidden
+        hh = hidden if head_hidden is None else head_hidden
+        self.teammates = DeepSet(dim, fs, sh, readout)
+        self.opponent_team = DeepSet(dim, fs, sh, readout)
+        self.all_opponents = DeepSet(dim, fs, sh, readout)
+        self.attack = ObjectiveHead(dim + fs + 2 * dim + fs, f, hh)
+        self.defend = ObjectiveHead(dim + fs + 2 * dim + fs, f, hh)
 
     def forward(
         self,
@@ -278,15 +376,49 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         opp_mask: torch.Tensor,  # [*B, n, T-1, n]
     ) -> tuple[torch.Tensor, torch.Tensor]:
         m = opp_rel.shape[-3]
-        phi_s = self.teammates(mate_rel, mate_mask)  # [*B, n, F]
-        phi_m = self.opponent_team(opp_rel, opp_mask)  # [*B, n, T-1, F]
-        phi_all = self.all_opponents(opp_rel.flatten(-3, -2), opp_mask.flatten(-2))  # [*B, n, F]
-        own = torch.cat([velocity, position, phi_s], -1)
-        attack_in = torch.cat(
-            [safe_rel[..., :m, :], phi_m, own.unsqueeze(-2).expand(*own.shape[:-1], m, -1)], -1
-        )
+        phi_s = self.teammates(mate_rel, mate_mask)  # [*B, n, Fs]
+        phi_m = self.opponent_team(opp_rel, opp_mask)  # [*B, n, T-1, Fs]
+        phi_all = self.all_opponents(opp_rel.flatten(-3, -2), opp_mask.flatten(-2))  # [*B, n, Fs]
+        own = torch.cat([velocity, position, phi_s], -1)  # [*B, n, 2d + Fs]
+        # g_attack([p_i - ds_m, Φ_m, own]) for every opponent m, own multiplied once
+        attack = self.attack(torch.cat([safe_rel[..., :m, :], phi_m], -1), own)
         defend_in = torch.cat([safe_rel[..., m, :], phi_all, own], -1).unsqueeze(-2)
-        return self._finish([self.attack(attack_in), self.defend(defend_in)])
+        return self._finish([attack, self.defend(defend_in)])
+
+
+class LeanAttackDefendEncoder(AttackDefendEncoder):
+    """The lean encoder of the attacker–defender scenario: :class:`AttackDefendEncoder`'s layout, one layer each.
+
+    Every set (teammates, each opponent team, all opponents) is ``Σ_j m_j tanh(A x_j + a)`` of
+    ``set_features`` (no φ2) and ``g_attack``/``g_defend`` are one ``Linear + tanh`` each;
+    teammates and opponents stay summed under their masks, opponent teams rows of one ``g``.
+
+    Args:
+        dim, features, normalisation: as :class:`AttackDefendEncoder`.
+        hidden: accepted so every encoder has one signature; the lean encoder has no hidden
+            layers (``model.hidden`` still sizes the actor and critic heads).
+        set_features: the size of each set's Φ.
+    """
+
+    def __init__(
+        self,
+        dim: int = 2,
+        features: int = 32,
+        hidden: Sequence[int] = (32, 32),
+        normalisation: Normalisation = "minmax",
+        *,
+        set_features: int = 16,
+    ) -> None:
+        super().__init__(
+            dim,
+            features,
+            hidden,
+            normalisation,
+            set_features=set_features,
+            set_hidden=(),
+            head_hidden=(),
+            readout=False,
+        )
 
 
 class FlatEncoder(_ObjectiveEncoder):

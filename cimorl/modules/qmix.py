@@ -238,16 +238,18 @@ def make_momix_modules(
     conditioning: str = "scale",
     embed_dim: int = 32,
     share_parameters: bool = True,
+    encoder_kind: str = "deepsets",
 ) -> dict[str, MOMixModules]:
     """MO-MIX modules for every group of ``env`` (untransformed: its specs size every network).
 
     The agent networks use the scenario's encoder (:func:`~cimorl.modules.encoder_class`); groups
     with the same observation, action and reward sizes share them when ``share_parameters``. Each
-    group has its own mixer (its team's value decomposition).
+    group has its own mixer (its team's value decomposition). ``encoder_kind`` is
+    ``model.encoder`` (``"deepsets"`` or ``"lean"``).
     """
     from cimorl.modules.builders import _group_signature
 
-    cls = encoder_class(env)
+    cls = encoder_class(env, encoder_kind)
     out: dict[str, MOMixModules] = {}
     built: dict[tuple, tuple[nn.Module, VectorQHead]] = {}
     batch = len(env.batch_size)

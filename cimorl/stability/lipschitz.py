@@ -144,14 +144,13 @@ def deepset_lipschitz(
     """
     if set_size < 0:
         raise ValueError(f"set_size must be >= 0, got {set_size}")
+    pooled = mlp_lipschitz(deepset.phi1) * math.sqrt(set_size)
+    if len(deepset.phi2) == 0:  # no φ2 (a lean encoder): R Σ_j φ1(x_j)
+        return pooled * (1.0 if readout is None else spectral_norm(readout))
     last = deepset.phi2[-1].weight  # [F, hidden]
     last_norm = spectral_norm(last if readout is None else readout @ last)
-    return (
-        last_norm
-        * mlp_lipschitz(deepset.phi2[:-1])
-        * mlp_lipschitz(deepset.phi1)
-        * math.sqrt(set_size)
-    )
+    rest = mlp_lipschitz(deepset.phi2[:-1]) if len(deepset.phi2) > 1 else 1.0
+    return last_norm * rest * pooled
 
 
 # ---------------------------------------------------------------------------- encoder Z
@@ -229,7 +228,7 @@ def _leaf(leaf_shapes: Mapping[str, tuple[int, ...]], name: str, encoder: nn.Mod
 def _(encoder: ResourceEncoder, leaf_shapes: Mapping[str, tuple[int, ...]]) -> EncoderBound:
     n_mates, d = _leaf(leaf_shapes, "teammates/rel_pos", encoder)
     k = _leaf(leaf_shapes, "consumers/rel_pos", encoder)[0]
-    f = encoder.teammates.phi2[-1].out_features
+    f = encoder.teammates.out_features  # every set's Φ size
     # deliver_in = [p_i - ds_k (d), Φ_k (F, fixed), v_i, p_i (2d), Φ_s (F)]
     own, mates = slice(d + f, 3 * d + f), (slice(3 * d + f, None), encoder.teammates, n_mates)
     deliver = _head_bound(encoder.deliver, [slice(0, d), own], [mates])
@@ -248,7 +247,7 @@ def _(encoder: ResourceEncoder, leaf_shapes: Mapping[str, tuple[int, ...]]) -> E
 def _(encoder: AttackDefendEncoder, leaf_shapes: Mapping[str, tuple[int, ...]]) -> EncoderBound:
     n_mates, d = _leaf(leaf_shapes, "teammates/rel_pos", encoder)
     n_teams_1, n_opp = _leaf(leaf_shapes, "opponents/rel_pos", encoder)[:2]
-    f = encoder.teammates.phi2[-1].out_features
+    f = encoder.teammates.out_features  # every set's Φ size
     # [p_i - ds (d), Φ_m or Φ_all (F), v_i, p_i (2d), Φ_s (F)]
     direct = [slice(0, d), slice(d + f, 3 * d + f)]
     mates = (slice(3 * d + f, None), encoder.teammates, n_mates)

@@ -1,27 +1,42 @@
-"""DeepSets encoders: shapes, masked-entry invariance, permutation invariance and equivariance."""
+"""Set encoders (DeepSets and lean): shapes, masked-entry invariance, permutation invariance and equivariance."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from cimorl.envs import ResourceAssignmentEnv
-from cimorl.modules import DeepSet, FlatEncoder, ResourceEncoder, normalise_embedding
+from cimorl.envs import ResourceAssignmentEnv, ResourceAssignmentScenario
+from cimorl.modules import (
+    LEAN_ENCODERS,
+    AttackDefendEncoder,
+    DeepSet,
+    FlatEncoder,
+    LeanAttackDefendEncoder,
+    LeanResourceEncoder,
+    ResourceEncoder,
+    encoder_variant,
+    normalise_embedding,
+)
+from cimorl.stability import encoder_lipschitz, encoder_scores
+
+RESOURCE = {"deepsets": ResourceEncoder, "lean": LeanResourceEncoder}
+ATTACK = {"deepsets": AttackDefendEncoder, "lean": LeanAttackDefendEncoder}
+KINDS = pytest.mark.parametrize("kind", ["deepsets", "lean"])
 
 
 def test_deepset_ignores_masked_entries_and_order():
     torch.manual_seed(0)
-    phi = DeepSet(3, 8)
-    x = torch.randn(4, 6, 3)
-    mask = torch.rand(4, 6) > 0.4
-    out = phi(x, mask)
-    garbage = torch.where(mask.unsqueeze(-1), x, torch.randn_like(x) * 1e3)
-    assert torch.equal(phi(garbage, mask), out)
-    perm = torch.randperm(6)
-    assert torch.allclose(phi(x[:, perm], mask[:, perm]), out, atol=1e-6)
-    # an empty set is a fixed point, not NaN
-    empty = phi(x, torch.zeros(4, 6, dtype=torch.bool))
-    assert torch.isfinite(empty).all() and torch.allclose(empty, empty[:1].expand(4, -1))
+    for phi in (DeepSet(3, 8), DeepSet(3, 8, hidden=(), readout=False)):
+        x = torch.randn(4, 6, 3)
+        mask = torch.rand(4, 6) > 0.4
+        out = phi(x, mask)
+        garbage = torch.where(mask.unsqueeze(-1), x, torch.randn_like(x) * 1e3)
+        assert torch.equal(phi(garbage, mask), out)
+        perm = torch.randperm(6)
+        assert torch.allclose(phi(x[:, perm], mask[:, perm]), out, atol=1e-6)
+        # an empty set is a fixed point, not NaN
+        empty = phi(x, torch.zeros(4, 6, dtype=torch.bool))
+        assert torch.isfinite(empty).all() and torch.allclose(empty, empty[:1].expand(4, -1))
 
 
 def test_minmax_embedding_in_unit_interval_and_flat_when_equal():
@@ -42,20 +57,22 @@ def _resource_obs(n_envs=3, **kw):
     return td
 
 
-def test_resource_encoder_shapes_and_range():
+@KINDS
+def test_resource_encoder_shapes_and_range(kind):
     torch.manual_seed(0)
     td = _resource_obs()
-    enc = ResourceEncoder(dim=2, features=16).as_module()
+    enc = RESOURCE[kind](dim=2, features=16).as_module()
     out = enc(td)
     assert out["agents", "features"].shape == (3, 5, 6, 16)
     xi = out["agents", "embedding"]
     assert xi.shape == (3, 5, 6) and (xi >= 0).all() and (xi <= 1).all()
 
 
-def test_resource_encoder_invisible_teammates_do_not_matter():
+@KINDS
+def test_resource_encoder_invisible_teammates_do_not_matter(kind):
     torch.manual_seed(0)
     td = _resource_obs(sensing_radius=0.3)
-    enc = ResourceEncoder(dim=2).as_module()
+    enc = RESOURCE[kind](dim=2).as_module()
     base = enc(td.clone())
     poked = td.clone()
     mask = poked["agents", "observation", "teammates", "mask"]
@@ -67,10 +84,11 @@ def test_resource_encoder_invisible_teammates_do_not_matter():
     assert torch.equal(enc(poked)["agents", "features"], base["agents", "features"])
 
 
-def test_resource_encoder_equivariant_in_agents_and_scales_to_other_sizes():
+@KINDS
+def test_resource_encoder_equivariant_in_agents_and_scales_to_other_sizes(kind):
     torch.manual_seed(0)
     td = _resource_obs()
-    enc = ResourceEncoder(dim=2).as_module()
+    enc = RESOURCE[kind](dim=2).as_module()
     perm = torch.tensor([3, 0, 4, 1, 2])
     obs = td["agents"]
     out = enc(td.clone())["agents", "features"]
@@ -80,6 +98,159 @@ def test_resource_encoder_equivariant_in_agents_and_scales_to_other_sizes():
     # the same parameters run with 3 consumers and 7 agents (shared g over objectives)
     other = _resource_obs(n_agents=7, n_consumers=3)
     assert enc(other)["agents", "features"].shape == (3, 7, 5, 32)
+
+
+@KINDS
+def test_resource_encoder_invariant_to_teammate_order_equivariant_in_consumers(kind):
+    torch.manual_seed(0)
+    enc = RESOURCE[kind](dim=2)
+    obs = _resource_obs()["agents", "observation"]
+    args = [obs[k] for k in enc.observation_keys]
+    vel, pos, c_rel, res, m_rel, m_mask = args
+    features, xi = enc(*args)
+    mates = torch.tensor([2, 0, 3, 1])
+    f_mates, _ = enc(vel, pos, c_rel, res, m_rel[..., mates, :], m_mask[..., mates])
+    assert torch.allclose(f_mates, features, atol=1e-6)
+    consumers = torch.tensor([1, 3, 0, 2])
+    f_cons, xi_cons = enc(vel, pos, c_rel[..., consumers, :], res[..., consumers, :], m_rel, m_mask)
+    order = torch.cat([consumers, torch.tensor([4, 5])])  # delivery k, then collision, connectivity
+    assert torch.allclose(f_cons, features[..., order, :], atol=1e-6)
+    assert torch.allclose(xi_cons, xi[..., order], atol=1e-6)
+
+
+def _attack_inputs(gen: torch.Generator, batch=4, n=3, teams=3, d=2):
+    """Random AttackDefendEncoder inputs with random masks (some entries hidden)."""
+    mate_mask = torch.rand(batch, n, n - 1, generator=gen) < 0.6
+    opp_mask = torch.rand(batch, n, teams - 1, n, generator=gen) < 0.6
+    return [
+        torch.randn(batch, n, d, generator=gen),
+        torch.randn(batch, n, d, generator=gen),
+        torch.randn(batch, n, teams, d, generator=gen),
+        torch.randn(batch, n, n - 1, d, generator=gen),
+        mate_mask,
+        torch.randn(batch, n, teams - 1, n, d, generator=gen),
+        opp_mask,
+    ]
+
+
+@KINDS
+def test_attack_defend_encoder_masks_and_permutations(kind):
+    torch.manual_seed(0)
+    enc = ATTACK[kind](dim=2, features=16)
+    vel, pos, safe, m_rel, m_mask, o_rel, o_mask = _attack_inputs(torch.Generator().manual_seed(0))
+    features, xi = enc(vel, pos, safe, m_rel, m_mask, o_rel, o_mask)
+    assert features.shape == (4, 3, 3, 16) and xi.shape == (4, 3, 3)
+    # what an agent cannot see does not matter
+    noise = lambda x, m: torch.where(m.unsqueeze(-1), x, 1e3 * torch.randn_like(x))  # noqa: E731
+    poked = enc(vel, pos, safe, noise(m_rel, m_mask), m_mask, noise(o_rel, o_mask), o_mask)
+    assert (~m_mask).any() and (~o_mask).any() and torch.equal(poked[0], features)
+    # teammates and the agents of one opponent team are sets
+    mates, agents = torch.tensor([1, 0]), torch.tensor([2, 0, 1])
+    shuffled = enc(
+        vel, pos, safe, m_rel[..., mates, :], m_mask[..., mates], o_rel[..., agents, :],
+        o_mask[..., agents],
+    )  # fmt: skip
+    assert torch.allclose(shuffled[0], features, atol=1e-5)
+    # opponent teams (and their homes) are rows of one g_attack: swapping them swaps the rows
+    swap = torch.tensor([1, 0])
+    safe_swapped = torch.cat([safe[..., swap, :], safe[..., 2:, :]], -2)
+    teams = enc(vel, pos, safe_swapped, m_rel, m_mask, o_rel[..., swap, :, :], o_mask[..., swap, :])
+    order = torch.tensor([1, 0, 2])
+    assert torch.allclose(teams[0], features[..., order, :], atol=1e-5)
+
+
+def _double(x: torch.Tensor) -> torch.Tensor:
+    """Floating leaves in float64, masks kept boolean."""
+    return x.double() if x.is_floating_point() else x
+
+
+def _reference_resource(enc: ResourceEncoder, vel, pos, c_rel, res, m_rel, m_mask):
+    """The Appendix formula as first written: every g on the full concatenated row."""
+    k = c_rel.shape[-2]
+    phi_s = enc.teammates(m_rel, m_mask)
+    phi_k = enc.resources(res.unsqueeze(-1))
+    own = torch.cat([vel, pos, phi_s], -1)
+    rows = torch.cat([c_rel, phi_k, own.unsqueeze(-2).expand(*own.shape[:-1], k, -1)], -1)
+    parts = [enc.deliver.g(rows), enc.collision.g(own.unsqueeze(-2))]
+    parts.append(enc.connectivity.g(own.unsqueeze(-2)))
+    return torch.cat(parts, -2)
+
+
+def _reference_attack(enc: AttackDefendEncoder, vel, pos, safe, m_rel, m_mask, o_rel, o_mask):
+    m = o_rel.shape[-3]
+    phi_s = enc.teammates(m_rel, m_mask)
+    phi_m = enc.opponent_team(o_rel, o_mask)
+    phi_all = enc.all_opponents(o_rel.flatten(-3, -2), o_mask.flatten(-2))
+    own = torch.cat([vel, pos, phi_s], -1)
+    rows = torch.cat(
+        [safe[..., :m, :], phi_m, own.unsqueeze(-2).expand(*own.shape[:-1], m, -1)], -1
+    )
+    defend = torch.cat([safe[..., m, :], phi_all, own], -1).unsqueeze(-2)
+    return torch.cat([enc.attack.g(rows), enc.defend.g(defend)], -2)
+
+
+@KINDS
+def test_split_first_layer_matches_the_concatenated_formula(kind):
+    torch.manual_seed(0)
+    enc = RESOURCE[kind](dim=2).double()
+    obs = _resource_obs()["agents", "observation"]
+    args = [_double(obs[k]) for k in enc.observation_keys]
+    features, _ = enc(*args)
+    assert torch.allclose(features, _reference_resource(enc, *args), atol=1e-12)
+    enc = ATTACK[kind](dim=2).double()
+    args = [_double(x) for x in _attack_inputs(torch.Generator())]
+    features, _ = enc(*args)
+    assert torch.allclose(features, _reference_attack(enc, *args), atol=1e-12)
+    with pytest.raises(ValueError, match="input columns"):
+        enc.attack(torch.zeros(1, 2, 3), torch.zeros(1, 4))
+
+
+def test_lean_encoders_are_far_smaller():
+    for deep, lean in (
+        (ResourceEncoder, LeanResourceEncoder),
+        (AttackDefendEncoder, ATTACK["lean"]),
+    ):
+        size = lambda cls: sum(p.numel() for p in cls(dim=2).parameters())  # noqa: E731
+        assert size(lean) * 4 < size(deep), (lean.__name__, size(lean), size(deep))
+
+
+def test_lipschitz_bound_holds_for_the_lean_layout():
+    """The Sec. VI bound (``cimorl.stability``) covers the lean layout: it exceeds local Jacobians."""
+    torch.manual_seed(0)
+    enc = LeanResourceEncoder(dim=2).double()
+    leaves = ResourceAssignmentScenario().observation_leaves
+    bound = encoder_lipschitz(enc, {k: v.shape for k, v in leaves.items()})
+    obs = _resource_obs(n_envs=16)["agents", "observation"]
+    args = [_double(obs[k][:, :1]) for k in enc.observation_keys]  # one agent per env
+    moving = [0, 1, 2, 4]  # velocity, position, consumer and teammate positions
+    sizes = [args[i][0].numel() for i in moving]
+
+    def features(flat: torch.Tensor) -> torch.Tensor:  # [B, S] -> [B, K F]
+        inputs = list(args)
+        for i, part in zip(moving, flat.split(sizes, -1), strict=True):
+            inputs[i] = part.reshape(args[i].shape)
+        return encoder_scores(enc, *inputs)[0].flatten(1)
+
+    x = torch.cat([args[i].flatten(1) for i in moving], -1)
+    jac = torch.autograd.functional.jacobian(features, x, vectorize=True)  # [B, KF, B, S]
+    per_env = torch.stack([jac[b, :, b] for b in range(x.shape[0])])
+    norms = torch.linalg.matrix_norm(per_env, 2)
+    assert (norms > 0).all() and float(norms.max()) <= bound.features
+
+
+def test_encoder_variant_maps_to_lean_and_refuses_unknown():
+    assert all(encoder_variant(deep, "lean") is lean for deep, lean in LEAN_ENCODERS.items())
+    assert encoder_variant(ResourceEncoder) is ResourceEncoder
+    assert encoder_variant(LeanResourceEncoder, "lean") is LeanResourceEncoder
+    assert encoder_variant(FlatEncoder, "lean") is FlatEncoder  # one MLP, no sets
+
+    class Custom(torch.nn.Module):
+        pass
+
+    with pytest.raises(ValueError, match="Custom has no lean variant"):
+        encoder_variant(Custom, "lean")
+    with pytest.raises(ValueError, match=r"model.encoder must be one of \['deepsets', 'lean'\]"):
+        encoder_variant(ResourceEncoder, "transformer")
 
 
 def test_flat_encoder():
