@@ -27,6 +27,7 @@ def test_every_benchmark_has_a_smoke_run_here():
 
 SMOKE = {
     "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
+    "encoder_throughput": ["--samples", "4", "--repeats", "1", "--threads", "1"],
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
     "experts_latency": ["--quick", "--threads", "1"],
     "mavlink_loop": ["--vehicles", "2", "--steps", "5", "--simulator", "thread", "--commands", "1"],

@@ -8,11 +8,18 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
-from cimorl.envs import ResourceAssignmentEnv
+from cimorl.algorithms import ModelConfig
+from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
 from cimorl.modules import (
+    AttackDefendEncoder,
+    LeanAttackDefendEncoder,
+    LeanResourceEncoder,
+    ResourceEncoder,
     VectorValueHead,
     WeightConditionedHead,
+    make_attack_defend_modules,
     make_flat_modules,
+    make_modules,
     make_resource_modules,
 )
 
@@ -53,10 +60,11 @@ def test_deterministic_policy_is_repeatable_and_random_is_not():
     assert not torch.equal(a, c)
 
 
-def test_whole_stack_is_permutation_equivariant():
+@pytest.mark.parametrize("kind", ["deepsets", "lean"])
+def test_whole_stack_is_permutation_equivariant(kind):
     torch.manual_seed(0)
     base = ResourceAssignmentEnv(num_envs=3, seed=1)
-    m = make_resource_modules(base)
+    m = make_resource_modules(base, encoder_kind=kind)
     env = TransformedEnv(base, m.env_transforms())
     td = env.reset()
     for _ in range(2):
@@ -145,3 +153,38 @@ def test_heads_reject_an_unknown_conditioning():
         WeightConditionedHead(3, features=4, action_dim=2, conditioning="film")
     with pytest.raises(ValueError, match="got 'film'"):
         VectorValueHead(3, features=4, conditioning="film")
+
+
+@pytest.mark.parametrize(
+    ("env", "group", "deep", "lean"),
+    [
+        (ResourceAssignmentEnv(num_envs=2, seed=0), "agents", ResourceEncoder, LeanResourceEncoder),
+        (
+            AttackDefendEnv(num_envs=2, seed=0),
+            "team_1",
+            AttackDefendEncoder,
+            LeanAttackDefendEncoder,
+        ),
+    ],
+)
+def test_encoder_kind_picks_the_class_of_actor_and_critic(env, group, deep, lean):
+    for kind, cls in (("deepsets", deep), ("lean", lean)):
+        m = make_modules(env, encoder_kind=kind)[group]
+        assert type(m.networks.encoder) is cls and type(m.networks.critic_encoder) is cls
+        assert m.networks.encoder is not m.networks.critic_encoder
+        out = m.policy(TransformedEnv(env, m.env_transforms()).reset())
+        assert out[group, "action"].shape == env.full_action_spec[group, "action"].shape
+    # sizes alone (no env) take the same choice
+    teams = make_attack_defend_modules(n_teams=3, n_agents=2, dim=2, encoder_kind="lean")
+    assert type(teams["team_2"].networks.encoder) is LeanAttackDefendEncoder
+    with pytest.raises(ValueError, match="model.encoder must be one of"):
+        make_modules(env, encoder_kind="attention")
+
+
+def test_model_config_checks_the_encoder_and_defaults_to_deepsets():
+    sizes = {"features": 8, "hidden": [8], "normalisation": "minmax"}
+    sizes |= {"share_parameters": True, "conditioning": "scale"}
+    assert ModelConfig(**sizes).encoder == "deepsets"  # checkpoints from before the choice
+    assert ModelConfig(**sizes, encoder="lean").encoder == "lean"
+    with pytest.raises(ValueError, match=r"model.encoder must be one of \['deepsets', 'lean'\]"):
+        ModelConfig(**sizes, encoder="set_transformer")

@@ -1,0 +1,33 @@
+"""The encoder benchmark measures both encoders of both scenarios and the lean one is the smaller."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import torch
+
+PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "encoder_throughput.py"
+
+
+def test_encoder_throughput_reports_both_encoders_per_scenario(capsys):
+    spec = importlib.util.spec_from_file_location("benchmark_encoder_throughput", PATH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    threads = torch.get_num_threads()
+    try:
+        results = module.main(["--samples", "2", "3", "--repeats", "1", "--threads", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    assert set(results) == {"resource", "attack_defend"}
+    for rows in results.values():
+        assert set(rows) == {"deepsets", "lean"}
+        for row in rows.values():
+            assert set(row) == {"fwd_bwd_2", "fwd_bwd_3", "flops_fwd_bwd", "params", "act_1"}
+            assert all(v > 0 for v in row.values())
+        # counted, not timed: the lean encoder does fewer matrix FLOPs with fewer parameters
+        assert rows["lean"]["flops_fwd_bwd"] < rows["deepsets"]["flops_fwd_bwd"] / 4
+        assert rows["lean"]["params"] < rows["deepsets"]["params"] / 4
+    assert "lean/deep" in capsys.readouterr().out
