@@ -188,3 +188,18 @@ def test_model_config_checks_the_encoder_and_defaults_to_deepsets():
     assert ModelConfig(**sizes, encoder="lean").encoder == "lean"
     with pytest.raises(ValueError, match=r"model.encoder must be one of \['deepsets', 'lean'\]"):
         ModelConfig(**sizes, encoder="set_transformer")
+
+
+@pytest.mark.parametrize("algo", ["cimorl", "momappo", "momix"])
+def test_the_config_key_reaches_every_algorithm_family(algo):
+    """``model.encoder=lean`` from the composed ``cimorl-train`` config builds lean networks."""
+    from _common import make_cfg
+
+    from cimorl.algorithms import build_algorithm
+
+    cfg = make_cfg(f"algo={algo}", "model.encoder=lean")
+    env = ResourceAssignmentEnv(num_envs=2, seed=0)
+    algorithm = build_algorithm(cfg.algo, env, cfg.model, seed=0)
+    m = algorithm.modules["agents"]
+    encoders = [m.encoder] if algo == "momix" else [m.networks.encoder, m.networks.critic_encoder]
+    assert all(type(e) is LeanResourceEncoder for e in encoders)
