@@ -7,8 +7,8 @@ default teams) and each ``model.encoder`` (``deepsets``, ``lean``), on observati
 random env steps, it measures:
 
 * the forward + backward time of one encoder per sample (one sample: one env frame, every agent
-  of one group), best of ``--repeats``, for each batch size in ``--samples`` (200 frames: one
-  minibatch of the ``paper`` preset);
+  of one group), best of ``--repeats`` rounds in which the two encoders alternate, for each
+  batch size in ``--samples`` (200 frames: one minibatch of the ``paper`` preset);
 * the forward time of one no-grad call on one env (what acting costs per encoder call);
 * the FLOPs per sample (``torch.utils.flop_counter``: matrix products only) and the parameters;
 
@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable
 
 import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torch.utils.flop_counter import FlopCounterMode
 
 from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
@@ -36,15 +38,21 @@ SCENARIOS = {
 }
 
 
-def _best(fn: Callable[[], object], repeats: int) -> float:
-    """Least wall time of ``fn`` over ``repeats`` calls after one warm-up (robust to other jobs)."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def _best(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Least wall time of each of ``fns`` over ``repeats`` rounds after one warm-up call each.
+
+    The functions alternate within a round, so a load from other jobs on a shared machine
+    slows both sides of a ratio alike.
+    """
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: min(t) for name, t in times.items()}
 
 
 def _observations(scenario: str, num_envs: int):
@@ -57,35 +65,52 @@ def _observations(scenario: str, num_envs: int):
     return env, group, td
 
 
-def measure(scenario: str, kind: str, samples: list[int], repeats: int) -> dict[str, float]:
-    """Times (s per sample), FLOPs per sample and parameters of one encoder of ``kind``."""
-    torch.manual_seed(0)
-    row: dict[str, float] = {}
-    for num_envs in samples:
-        env, group, td = _observations(scenario, num_envs)
-        encoder = encoder_class(env, kind).for_env(env, group)
-        module = encoder.as_module(group)
-        obs = td.select(*module.in_keys)
+def _forward_backward(module: TensorDictModule, obs: TensorDict, group: str) -> Callable[[], None]:
+    """One forward + backward of ``module`` on ``obs``."""
 
-        def forward_backward(module=module, obs=obs, group=group) -> None:
-            module.zero_grad(set_to_none=True)
-            out = module(obs.clone(False))
-            (out[group, "features"].sum() + out[group, "embedding"].sum()).backward()
+    def run() -> None:
+        module.zero_grad(set_to_none=True)
+        out = module(obs.clone(False))
+        # squares: a dense gradient, as a loss gives (a plain sum's is one expanded scalar)
+        (out[group, "features"].square().sum() + out[group, "embedding"].square().sum()).backward()
 
-        row[f"fwd_bwd_{num_envs}"] = _best(forward_backward, repeats) / num_envs
-    with FlopCounterMode(display=False) as counter:
-        forward_backward()
-    row["flops_fwd_bwd"] = counter.get_total_flops() / samples[-1]
-    row["params"] = sum(p.numel() for p in encoder.parameters())
-    env, group, td = _observations(scenario, 1)
-    one = td.select(*module.in_keys)
+    return run
 
-    def act() -> None:
+
+def _act(module: TensorDictModule, obs: TensorDict) -> Callable[[], None]:
+    """One no-grad forward of ``module`` on ``obs`` (acting)."""
+
+    def run() -> None:
         with torch.no_grad():
-            module(one.clone(False))
+            module(obs.clone(False))
 
-    row["act_1"] = _best(act, 5 * repeats)
-    return row
+    return run
+
+
+def measure(scenario: str, samples: list[int], repeats: int) -> dict[str, dict[str, float]]:
+    """Per ``model.encoder``: times (s per sample; acting s per call), FLOPs per sample, parameters."""
+    rows: dict[str, dict[str, float]] = {kind: {} for kind in ENCODER_KINDS}
+    for num_envs in [*samples, 1]:
+        env, group, td = _observations(scenario, num_envs)
+        modules = {}
+        for kind in ENCODER_KINDS:
+            torch.manual_seed(0)
+            modules[kind] = encoder_class(env, kind).for_env(env, group).as_module(group)
+        obs = td.select(*modules["deepsets"].in_keys)
+        if num_envs == 1:
+            best = _best({k: _act(m, obs) for k, m in modules.items()}, 5 * repeats)
+            for kind, seconds in best.items():
+                rows[kind]["act_1"] = seconds
+            continue
+        runs = {k: _forward_backward(m, obs, group) for k, m in modules.items()}
+        for kind, seconds in _best(runs, repeats).items():
+            rows[kind][f"fwd_bwd_{num_envs}"] = seconds / num_envs
+        for kind, run in runs.items():
+            with FlopCounterMode(display=False) as counter:
+                run()
+            rows[kind]["flops_fwd_bwd"] = counter.get_total_flops() / num_envs
+            rows[kind]["params"] = sum(p.numel() for p in modules[kind].parameters())
+    return rows
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]]:
@@ -104,7 +129,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]
     )
     results: dict[str, dict[str, dict[str, float]]] = {}
     for scenario in args.scenarios:
-        rows = {kind: measure(scenario, kind, args.samples, args.repeats) for kind in ENCODER_KINDS}
+        rows = measure(scenario, args.samples, args.repeats)
         results[scenario] = rows
         print(f"\n## {scenario}")
         print(f"{'':28s}" + "".join(f"{k:>12s}" for k in (*ENCODER_KINDS, "lean/deep")))
