@@ -3,7 +3,7 @@
 ``model.encoder`` picks one of two per scenario: ``deepsets``, the paper's Appendix encoder
 (:class:`ResourceEncoder`, :class:`AttackDefendEncoder`), or ``lean``
 (:class:`LeanResourceEncoder`, :class:`LeanAttackDefendEncoder`), the same layout with one
-``Linear + tanh`` per set element and per objective and no readout MLP, ~15x fewer FLOPs.
+``Linear + tanh`` per set element and per objective and no readout MLP, 15-23x fewer FLOPs.
 
 Each scenario encoder turns one agent's observation (a nested TensorDict of masked sets) into
 objective-specific features ``[*B, N, K, F]`` and the preference embedding Ξ ``[*B, N, K]``

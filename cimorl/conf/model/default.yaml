@@ -5,8 +5,8 @@ features: 32
 hidden: [32, 32]
 normalisation: minmax
 # the scenario encoders: deepsets (the paper's Appendix DeepSets, [32, 32] MLPs per set and per
-# objective) or lean (one Linear + tanh per set element and per objective, ~6x faster per
-# sample; docs/architecture.md, docs/benchmarks.md "Encoders")
+# objective) or lean (one Linear + tanh per set element and per objective: 15-23x fewer FLOPs,
+# ~3x less time per sample; docs/architecture.md, docs/benchmarks.md "Encoders")
 encoder: deepsets
 share_parameters: true
 # how the actor and the critic take their weights: concat appends w to the objective features; scale also
