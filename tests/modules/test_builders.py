@@ -177,7 +177,7 @@ def test_encoder_kind_picks_the_class_of_actor_and_critic(env, group, deep, lean
     # sizes alone (no env) take the same choice
     teams = make_attack_defend_modules(n_teams=3, n_agents=2, dim=2, encoder_kind="lean")
     assert type(teams["team_2"].networks.encoder) is LeanAttackDefendEncoder
-    with pytest.raises(ValueError, match="model.encoder must be one of"):
+    with pytest.raises(ValueError, match=r"model\.encoder must be one of"):
         make_modules(env, encoder_kind="attention")
 
 
@@ -203,3 +203,28 @@ def test_the_config_key_reaches_every_algorithm_family(algo):
     m = algorithm.modules["agents"]
     encoders = [m.encoder] if algo == "momix" else [m.networks.encoder, m.networks.critic_encoder]
     assert all(type(e) is LeanResourceEncoder for e in encoders)
+
+
+def test_a_checkpoint_rebuilds_the_encoder_it_was_trained_with():
+    """``load_policy`` (``cimorl-eval``) reads ``model.encoder`` from the checkpoint's config."""
+    from _common import make_cfg
+    from omegaconf import OmegaConf
+
+    from cimorl.algorithms import build_algorithm
+    from cimorl.errors import ConfigError
+    from cimorl.training import load_policy
+
+    cfg = make_cfg("model.encoder=lean")
+    env = ResourceAssignmentEnv(num_envs=1, seed=0)
+    trained = build_algorithm(cfg.algo, env, cfg.model, seed=0)
+    state = {"config": OmegaConf.to_container(cfg), "algorithm": trained.state_dict()}
+    loaded = load_policy(state, env)
+    net, ref = loaded.modules["agents"].networks, trained.modules["agents"].networks
+    assert type(net.encoder) is LeanResourceEncoder
+    assert torch.equal(net.encoder.deliver.g[0].weight, ref.encoder.deliver.g[0].weight)
+    del state["config"]["model"]["encoder"]  # written before the choice existed: deepsets
+    with pytest.raises(ConfigError, match="critic_encoder"):
+        load_policy(state, env)  # a deepsets model does not take the lean networks
+    old = build_algorithm(cfg.algo, env, {**cfg.model, "encoder": "deepsets"}, seed=0)
+    state["algorithm"] = old.state_dict()
+    assert type(load_policy(state, env).modules["agents"].networks.encoder) is ResourceEncoder
