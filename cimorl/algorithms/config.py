@@ -63,6 +63,9 @@ class ModelConfig:
     normalisation: str = MISSING  # minmax | softmax
     share_parameters: bool = MISSING  # groups with the same specs share networks (self-play)
     conditioning: str = MISSING  # how the actor takes its weights: concat | scale
+    # deepsets (the paper's encoders) | lean (one layer per set and objective); a default, so
+    # checkpoints written before the choice existed rebuild the encoder they were trained with
+    encoder: str = "deepsets"
     weights: dict[str, Any] = field(default_factory=dict)  # OpinionDynamicsWeights kwargs
     # the policy mean: absolute (a point of the box, the paper) | relative (own position + offset)
     action_reference: str = "absolute"
@@ -75,6 +78,7 @@ class ModelConfig:
             check_range("model.hidden", size, 1)
         check_choice("model.normalisation", self.normalisation, ("minmax", "softmax"))
         check_choice("model.conditioning", self.conditioning, ("concat", "scale"))
+        check_choice("model.encoder", self.encoder, ("deepsets", "lean"))
         check_choice("model.action_reference", self.action_reference, ("absolute", "relative"))
         check_range("model.action_reach", self.action_reach, 0.0, low_open=True)
         check_range("model.init_scale", self.init_scale, 0.0, low_open=True)

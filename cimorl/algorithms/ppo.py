@@ -138,6 +138,7 @@ class PPOAlgorithm(Algorithm):
             share_parameters=model.share_parameters,
             conditioning=model.conditioning,
             head_kwargs=model.head_kwargs(),
+            encoder_kind=model.encoder,
         )
         k = {m.num_objectives for m in self.modules.values()}
         if len(k) != 1:

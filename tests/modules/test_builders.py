@@ -8,11 +8,18 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
-from cimorl.envs import ResourceAssignmentEnv
+from cimorl.algorithms import ModelConfig
+from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
 from cimorl.modules import (
+    AttackDefendEncoder,
+    LeanAttackDefendEncoder,
+    LeanResourceEncoder,
+    ResourceEncoder,
     VectorValueHead,
     WeightConditionedHead,
+    make_attack_defend_modules,
     make_flat_modules,
+    make_modules,
     make_resource_modules,
 )
 
@@ -53,10 +60,11 @@ def test_deterministic_policy_is_repeatable_and_random_is_not():
     assert not torch.equal(a, c)
 
 
-def test_whole_stack_is_permutation_equivariant():
+@pytest.mark.parametrize("kind", ["deepsets", "lean"])
+def test_whole_stack_is_permutation_equivariant(kind):
     torch.manual_seed(0)
     base = ResourceAssignmentEnv(num_envs=3, seed=1)
-    m = make_resource_modules(base)
+    m = make_resource_modules(base, encoder_kind=kind)
     env = TransformedEnv(base, m.env_transforms())
     td = env.reset()
     for _ in range(2):
@@ -193,3 +201,76 @@ def test_relative_actions_refuse_an_env_without_positions():
     env = MOPettingZooWrapper(ResourceAssignmentParallelEnv(), seed=0)  # one flat Box
     with pytest.raises(ValueError, match=r"needs a \('agents', 'observation', 'position'\) leaf"):
         make_modules(env, head_kwargs={"reference": "relative"})
+@pytest.mark.parametrize(
+    ("env", "group", "deep", "lean"),
+    [
+        (ResourceAssignmentEnv(num_envs=2, seed=0), "agents", ResourceEncoder, LeanResourceEncoder),
+        (
+            AttackDefendEnv(num_envs=2, seed=0),
+            "team_1",
+            AttackDefendEncoder,
+            LeanAttackDefendEncoder,
+        ),
+    ],
+)
+def test_encoder_kind_picks_the_class_of_actor_and_critic(env, group, deep, lean):
+    for kind, cls in (("deepsets", deep), ("lean", lean)):
+        m = make_modules(env, encoder_kind=kind)[group]
+        assert type(m.networks.encoder) is cls and type(m.networks.critic_encoder) is cls
+        assert m.networks.encoder is not m.networks.critic_encoder
+        out = m.policy(TransformedEnv(env, m.env_transforms()).reset())
+        assert out[group, "action"].shape == env.full_action_spec[group, "action"].shape
+    # sizes alone (no env) take the same choice
+    teams = make_attack_defend_modules(n_teams=3, n_agents=2, dim=2, encoder_kind="lean")
+    assert type(teams["team_2"].networks.encoder) is LeanAttackDefendEncoder
+    with pytest.raises(ValueError, match=r"model\.encoder must be one of"):
+        make_modules(env, encoder_kind="attention")
+
+
+def test_model_config_checks_the_encoder_and_defaults_to_deepsets():
+    sizes = {"features": 8, "hidden": [8], "normalisation": "minmax"}
+    sizes |= {"share_parameters": True, "conditioning": "scale"}
+    assert ModelConfig(**sizes).encoder == "deepsets"  # checkpoints from before the choice
+    assert ModelConfig(**sizes, encoder="lean").encoder == "lean"
+    with pytest.raises(ValueError, match=r"model.encoder must be one of \['deepsets', 'lean'\]"):
+        ModelConfig(**sizes, encoder="set_transformer")
+
+
+@pytest.mark.parametrize("algo", ["cimorl", "momappo", "momix"])
+def test_the_config_key_reaches_every_algorithm_family(algo):
+    """``model.encoder=lean`` from the composed ``cimorl-train`` config builds lean networks."""
+    from _common import make_cfg
+
+    from cimorl.algorithms import build_algorithm
+
+    cfg = make_cfg(f"algo={algo}", "model.encoder=lean")
+    env = ResourceAssignmentEnv(num_envs=2, seed=0)
+    algorithm = build_algorithm(cfg.algo, env, cfg.model, seed=0)
+    m = algorithm.modules["agents"]
+    encoders = [m.encoder] if algo == "momix" else [m.networks.encoder, m.networks.critic_encoder]
+    assert all(type(e) is LeanResourceEncoder for e in encoders)
+
+
+def test_a_checkpoint_rebuilds_the_encoder_it_was_trained_with():
+    """``load_policy`` (``cimorl-eval``) reads ``model.encoder`` from the checkpoint's config."""
+    from _common import make_cfg
+    from omegaconf import OmegaConf
+
+    from cimorl.algorithms import build_algorithm
+    from cimorl.errors import ConfigError
+    from cimorl.training import load_policy
+
+    cfg = make_cfg("model.encoder=lean")
+    env = ResourceAssignmentEnv(num_envs=1, seed=0)
+    trained = build_algorithm(cfg.algo, env, cfg.model, seed=0)
+    state = {"config": OmegaConf.to_container(cfg), "algorithm": trained.state_dict()}
+    loaded = load_policy(state, env)
+    net, ref = loaded.modules["agents"].networks, trained.modules["agents"].networks
+    assert type(net.encoder) is LeanResourceEncoder
+    assert torch.equal(net.encoder.deliver.g[0].weight, ref.encoder.deliver.g[0].weight)
+    del state["config"]["model"]["encoder"]  # written before the choice existed: deepsets
+    with pytest.raises(ConfigError, match="critic_encoder"):
+        load_policy(state, env)  # a deepsets model does not take the lean networks
+    old = build_algorithm(cfg.algo, env, {**cfg.model, "encoder": "deepsets"}, seed=0)
+    state["algorithm"] = old.state_dict()
+    assert type(load_policy(state, env).modules["agents"].networks.encoder) is ResourceEncoder

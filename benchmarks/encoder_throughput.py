@@ -1,0 +1,145 @@
+"""Encoder throughput: the lean encoders against the paper's DeepSets encoders, in one process.
+
+Run: ``python benchmarks/encoder_throughput.py [--samples 200 2000] [--threads 1]``.
+
+For each scenario (``resource``: 5 agents, 4 consumers, 3 resource types; ``attack_defend``: the
+default teams) and each ``model.encoder`` (``deepsets``, ``lean``), on observations of a few
+random env steps, it measures:
+
+* the forward + backward time of one encoder per sample (one sample: one env frame, every agent
+  of one group), best of ``--repeats`` rounds in which the two encoders alternate, for each
+  batch size in ``--samples`` (200 frames: one minibatch of the ``paper`` preset);
+* the forward time of one no-grad call on one env (what acting costs per encoder call);
+* the FLOPs per sample (``torch.utils.flop_counter``: matrix products only) and the parameters;
+
+and prints the ratio lean / deepsets of each. One CIMORL update runs two encoders (actor and
+critic), so these ratios bound what the choice changes in ``benchmarks/train_throughput.py``
+(``model.encoder=lean`` as an override).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch.utils.flop_counter import FlopCounterMode
+
+from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
+from cimorl.modules import ENCODER_KINDS, encoder_class
+
+SCENARIOS = {
+    "resource": (ResourceAssignmentEnv, "agents"),
+    "attack_defend": (AttackDefendEnv, "team_0"),
+}
+
+
+def _best(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Least wall time of each of ``fns`` over ``repeats`` rounds after one warm-up call each.
+
+    The functions alternate within a round, so a load from other jobs on a shared machine
+    slows both sides of a ratio alike.
+    """
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for fn in fns.values():
+        fn()
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: min(t) for name, t in times.items()}
+
+
+def _observations(scenario: str, num_envs: int):
+    """An env of the scenario and its observations after 2 random steps (some sets masked)."""
+    cls, group = SCENARIOS[scenario]
+    env = cls(num_envs=num_envs, seed=0)
+    td = env.reset()
+    for _ in range(2):
+        td = env.rand_step(td)["next"]
+    return env, group, td
+
+
+def _forward_backward(module: TensorDictModule, obs: TensorDict, group: str) -> Callable[[], None]:
+    """One forward + backward of ``module`` on ``obs``."""
+
+    def run() -> None:
+        module.zero_grad(set_to_none=True)
+        out = module(obs.clone(False))
+        # squares: a dense gradient, as a loss gives (a plain sum's is one expanded scalar)
+        (out[group, "features"].square().sum() + out[group, "embedding"].square().sum()).backward()
+
+    return run
+
+
+def _act(module: TensorDictModule, obs: TensorDict) -> Callable[[], None]:
+    """One no-grad forward of ``module`` on ``obs`` (acting)."""
+
+    def run() -> None:
+        with torch.no_grad():
+            module(obs.clone(False))
+
+    return run
+
+
+def measure(scenario: str, samples: list[int], repeats: int) -> dict[str, dict[str, float]]:
+    """Per ``model.encoder``: times (s per sample; acting s per call), FLOPs per sample, parameters."""
+    rows: dict[str, dict[str, float]] = {kind: {} for kind in ENCODER_KINDS}
+    for num_envs in [*samples, 1]:
+        env, group, td = _observations(scenario, num_envs)
+        modules = {}
+        for kind in ENCODER_KINDS:
+            torch.manual_seed(0)
+            modules[kind] = encoder_class(env, kind).for_env(env, group).as_module(group)
+        obs = td.select(*modules["deepsets"].in_keys)
+        if num_envs == 1:
+            best = _best({k: _act(m, obs) for k, m in modules.items()}, 5 * repeats)
+            for kind, seconds in best.items():
+                rows[kind]["act_1"] = seconds
+            continue
+        runs = {k: _forward_backward(m, obs, group) for k, m in modules.items()}
+        for kind, seconds in _best(runs, repeats).items():
+            rows[kind][f"fwd_bwd_{num_envs}"] = seconds / num_envs
+        for kind, run in runs.items():
+            with FlopCounterMode(display=False) as counter:
+                run()
+            rows[kind]["flops_fwd_bwd"] = counter.get_total_flops() / num_envs
+            rows[kind]["params"] = sum(p.numel() for p in modules[kind].parameters())
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, nargs="+", default=[200, 2000])
+    parser.add_argument(
+        "--scenarios", nargs="+", choices=sorted(SCENARIOS), default=sorted(SCENARIOS)
+    )
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    print(
+        f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} thread(s); one encoder, times per sample (one env frame)"
+    )
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    for scenario in args.scenarios:
+        rows = measure(scenario, args.samples, args.repeats)
+        results[scenario] = rows
+        print(f"\n## {scenario}")
+        print(f"{'':28s}" + "".join(f"{k:>12s}" for k in (*ENCODER_KINDS, "lean/deep")))
+        for name in rows["deepsets"]:
+            deep, lean = rows["deepsets"][name], rows["lean"][name]
+            scale, unit = (1e6, "us") if name.startswith(("fwd", "act")) else (1.0, "")
+            label = f"{name} {unit}".strip()
+            print(f"{label:28s}{deep * scale:12.1f}{lean * scale:12.1f}{lean / deep:12.3f}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
