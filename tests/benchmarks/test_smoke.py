@@ -27,6 +27,7 @@ def test_every_benchmark_has_a_smoke_run_here():
 
 SMOKE = {
     "env_throughput": ["--steps", "3", "--sizes", "1", "4", "--threads", "1"],
+    "imitation_probe": ["--steps", "2", "--envs", "2", "--eval-envs", "2", "--max-steps", "5"],
     "encoder_throughput": ["--samples", "4", "--repeats", "1", "--threads", "1"],
     "weights_step": ["--agents", "5", "--envs", "4", "--quick", "--seeds", "1", "--steps", "5"],
     "experts_latency": ["--quick", "--threads", "1"],

@@ -201,6 +201,8 @@ def test_relative_actions_refuse_an_env_without_positions():
     env = MOPettingZooWrapper(ResourceAssignmentParallelEnv(), seed=0)  # one flat Box
     with pytest.raises(ValueError, match=r"needs a \('agents', 'observation', 'position'\) leaf"):
         make_modules(env, head_kwargs={"reference": "relative"})
+
+
 @pytest.mark.parametrize(
     ("env", "group", "deep", "lean"),
     [
