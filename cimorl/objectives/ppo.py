@@ -38,7 +38,7 @@ from cimorl.objectives.ppo_terms import (
     policy_entropy,
 )
 from cimorl.objectives.surrogate import clipped_surrogate, standardise
-from cimorl.objectives.value import install_value_estimator
+from cimorl.objectives.value import VectorGAE, install_value_estimator, shared_critic_values
 
 __all__ = ["MultiObjectivePPOLoss"]
 
@@ -133,6 +133,9 @@ class MultiObjectivePPOLoss(LossModule):
     )
 
     _loss_names: tuple[str, ...] = ("loss_policy", "loss_expert", "loss_entropy", "loss_critic")
+    #: compute_advantage encodes each observation once (False: the estimator's own two passes,
+    #: the reference the tests compare against)
+    _shared_critic_pass: bool = True
     _diagnostic_names: tuple[str, ...] = (
         "entropy",
         "clip_fraction",
@@ -300,7 +303,12 @@ class MultiObjectivePPOLoss(LossModule):
 
         Runs the value estimator (:class:`VectorGAE` by default) on a ``[*B, T]`` rollout. The
         bootstrap value ``V(z_{t+1}, w_t)`` reuses the weights of step ``t``: they are copied to
-        ``("next", weights)`` when that entry is absent.
+        ``("next", weights)`` when that entry is absent. With the default :class:`VectorGAE` on a
+        two-stage critic (encoder, then head on the features and weights) the encoder runs once
+        per observation: on the ``T`` root ones and on the ``next`` ones that are not the
+        following step's root observation (the last step, episode ends); the head runs on both
+        weights (:func:`~cimorl.objectives.value.shared_critic_values`). The values are those
+        of the estimator's own pass over root and ``next`` entries, to float rounding.
 
         Args:
             tensordict: ``[*B, T]`` rollout (time last, or the dim named ``"time"``).
@@ -311,8 +319,36 @@ class MultiObjectivePPOLoss(LossModule):
         next_weights = ("next", *as_tuple(self.tensor_keys.weights))
         if tensordict.get(next_weights, None) is None:
             tensordict.set(next_weights, self._require(tensordict, "weights"))
-        self.value_estimator(tensordict)
+        estimator = self.value_estimator
+        values = None
+        if self._shared_critic_pass and self._estimator_takes_values(estimator, tensordict):
+            values = shared_critic_values(self.critic_network, tensordict, self.tensor_keys.value)
+        if values is None:  # the estimator evaluates its critic on the root and next entries
+            estimator(tensordict)
+            return tensordict
+        value_key = self.tensor_keys.value
+        tensordict.set(value_key, values[0])
+        tensordict.set(("next", *as_tuple(value_key)), values[1])
+        network, estimator.value_network = estimator.value_network, None
+        try:  # the estimator reads the values written above instead of calling its network
+            estimator(tensordict)
+        finally:
+            estimator.value_network = network
         return tensordict
+
+    def _estimator_takes_values(self, estimator: ValueEstimatorBase, td: TensorDictBase) -> bool:
+        """Whether ``estimator`` (a plain GAE on this critic, time last) can take given values."""
+        names = list(td.names) if td.ndim else []
+        time_last = "time" not in names or names.index("time") == td.ndim - 1
+        fixed = getattr(estimator, "time_dim", None)
+        time_last = time_last and fixed in (None, -1, td.ndim - 1)
+        return (
+            isinstance(estimator, VectorGAE)
+            and estimator.value_network is self.critic_network
+            and not getattr(estimator, "shifted", False)
+            and estimator.tensor_keys.value == self.tensor_keys.value
+            and time_last
+        )
 
     # ------------------------------------------------------------------ helpers
     def _require(self, tensordict: TensorDictBase, name: str) -> Tensor:

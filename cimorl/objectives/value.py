@@ -10,12 +10,16 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, default_value_kwargs
 from torchrl.objectives.value import GAE, ValueEstimatorBase
 
-__all__ = ["VectorGAE", "install_value_estimator"]
+__all__ = ["VectorGAE", "install_value_estimator", "shared_critic_values"]
 
 
 def _broadcast_signal(name: str, signal: Tensor, value: Tensor) -> Tensor:
@@ -122,3 +126,79 @@ def install_value_estimator(
             f"{type(loss).__name__} supports ValueEstimators.GAE (vector GAE) or a "
             f"ValueEstimatorBase instance or subclass, got value_type={value_type}"
         )
+
+
+def _split_critic(critic: TensorDictModuleBase) -> tuple[Any, Any] | None:
+    """``(encoder, head)`` of a two-stage critic whose encoder reads only observations, or ``None``.
+
+    The encoder is the expensive part (DeepSets over every set element); the head takes its
+    features and the weights. A critic of another form is evaluated whole by the estimator.
+    """
+    if not isinstance(critic, TensorDictSequential) or len(critic.module) != 2:
+        return None
+    encoder, head = critic.module
+    produced = set(encoder.out_keys)
+    if not produced & set(head.in_keys) or set(encoder.in_keys) & set(head.in_keys):
+        return None
+    return encoder, head
+
+
+def _same_as_following(nxt: TensorDictBase, root: TensorDictBase, ndim: int) -> Tensor:
+    """``[*B, T]`` bool: step ``t``'s ``next`` entries equal step ``t + 1``'s root ones, exactly.
+
+    The last step has no following one (``False``); so have steps where an episode ended and the
+    env was reset, or where any read key (observations, recurrent state) differs.
+    """
+    same = torch.zeros(nxt.shape, dtype=torch.bool, device=nxt.device)
+    body = same[..., :-1]  # [*B, T - 1], a view
+    body.fill_(True)
+    ahead, behind = nxt[..., :-1], root[..., 1:]  # batch-dim (time) slices
+    for key in root.keys(include_nested=True, leaves_only=True):
+        equal = ahead.get(key) == behind.get(key)  # [*B, T - 1, *F]
+        body &= equal.reshape(*equal.shape[:ndim], -1).all(-1)
+    return same
+
+
+@torch.no_grad()
+def shared_critic_values(
+    critic: TensorDictModuleBase, tensordict: TensorDictBase, value_key: NestedKey
+) -> tuple[Tensor, Tensor] | None:
+    """``V(z_t, w_t)`` and ``V(z_{t+1}, w'_t)`` of a ``[*B, T]`` rollout (time last), one encoder pass.
+
+    The critic's encoder runs on the ``T`` root observations and only on those ``next``
+    observations that are not the following step's root observation (the last step, episode
+    ends); its features are shifted for the others. The head then runs twice, on the root
+    weights and on ``("next", weights)``, so the result is what the critic evaluated on both
+    ``tensordict`` and ``tensordict["next"]`` gives (``value`` / ``next value`` ``[*B, T, N, K]``,
+    to float rounding), at about half the encoder's work. ``None`` when the critic is not an
+    observation encoder followed by a head (evaluate it whole).
+    """
+    split = _split_critic(critic)
+    if split is None or tensordict.ndim < 1:
+        return None
+    encoder, head = split
+    ndim = tensordict.ndim
+    nxt_all = tensordict.get("next")
+    head_keys = [k for k in head.in_keys if k not in set(encoder.out_keys)]
+    for key in (*encoder.in_keys, *head_keys):
+        if tensordict.get(key, None) is None or nxt_all.get(key, None) is None:
+            return None
+    # a NaN next observation (a compact collector's trajectory end) stands for the root one
+    data = ValueEstimatorBase._sanitize_next_obs_nan(tensordict, list(encoder.in_keys))
+    root = data.select(*encoder.in_keys)
+    nxt = data.get("next").select(*encoder.in_keys)
+    own = ~_same_as_following(nxt, root, ndim)  # [*B, T]: next observations to encode
+    feats = encoder(root.clone(False))  # [*B, T]
+    own_feats = encoder(nxt[own])  # [M], M = the number of own next observations
+    feature_keys = [k for k in encoder.out_keys if k in set(head.in_keys)]
+    root_in = data.select(*head_keys)
+    next_in = data.get("next").select(*head_keys)
+    for key in feature_keys:
+        f = feats.get(key)  # [*B, T, ...]
+        steps = f.shape[ndim - 1]
+        shifted = torch.empty_like(f)
+        shifted.narrow(ndim - 1, 0, steps - 1).copy_(f.narrow(ndim - 1, 1, steps - 1))
+        shifted[own] = own_feats.get(key)  # every last step, and the episode ends
+        root_in.set(key, f)
+        next_in.set(key, shifted)
+    return head(root_in).get(value_key), head(next_in).get(value_key)

@@ -1,0 +1,134 @@
+"""The training speed-ups change nothing beyond float rounding: one critic encoder pass for GAE."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _common import SMALL_TEAMS, make_cfg
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, TransformedEnv
+
+from cimorl.algorithms import build_algorithm
+from cimorl.objectives.ppo import MultiObjectivePPOLoss
+from cimorl.objectives.value import shared_critic_values
+from cimorl.training import make_env_factory
+
+#: two episodes per env and batch, so that an episode ends (and the env resets) mid-batch
+TWO_EPISODES = ["env.max_steps=5", "algo.frames_per_batch=20"]
+
+
+def _build(*overrides: str):
+    cfg = make_cfg(*TWO_EPISODES, *overrides)
+    torch.manual_seed(0)
+    env = make_env_factory(cfg.env)(cfg.env.num_envs, 0)
+    algo = build_algorithm(cfg.algo, env, cfg.model, seed=0, total_iterations=2)
+    collector = Collector(
+        TransformedEnv(env, Compose(*algo.transforms)),
+        algo.policy,
+        frames_per_batch=cfg.algo.frames_per_batch,
+        total_frames=2 * cfg.algo.frames_per_batch,
+        auto_register_policy_transforms=False,
+        **algo.collector_kwargs(),
+    )
+    return algo, collector
+
+
+def _train(shared: bool, overrides: list[str], monkeypatch) -> tuple[list, list, list, list]:
+    """Two seeded iterations: the rows, initial and final parameters, each batch's GAE outputs."""
+    monkeypatch.setattr(MultiObjectivePPOLoss, "_shared_critic_pass", shared)
+    algo, collector = _build(*overrides)
+    initial = [p.detach().clone() for p in algo.params]
+    rows, gae = [], []
+    for batch in collector:
+        rows.append(algo.update(batch))
+        gae.append(
+            {g: batch[g].select("advantage", "value_target", "state_value") for g in algo.groups}
+        )
+    collector.shutdown()
+    return rows, initial, [p.detach().clone() for p in algo.params], gae
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["algo=cimorl"],
+        pytest.param(["algo=momappo", *SMALL_TEAMS], marks=pytest.mark.integration),
+    ],
+    ids=["cimorl-resource", "momappo-attack_defend"],
+)
+def test_two_iterations_match_the_critic_evaluated_on_every_next_observation(
+    overrides, monkeypatch
+):
+    ref_rows, initial, ref_params, ref_gae = _train(False, overrides, monkeypatch)
+    rows, _, params, gae = _train(True, overrides, monkeypatch)
+    assert len(rows) == len(ref_rows) == 2
+    for row, ref in zip(rows, ref_rows, strict=True):
+        assert row.keys() == ref.keys()
+        for key in ref:
+            assert row[key] == pytest.approx(ref[key], rel=1e-4, abs=1e-5), key
+    for batch, ref in zip(gae, ref_gae, strict=True):
+        for g in ref:
+            for key in ("advantage", "value_target", "state_value"):
+                torch.testing.assert_close(batch[g][key], ref[g][key], rtol=1e-5, atol=1e-5)
+    # Adam moves a parameter whose gradient is ~0 by up to lr either way, so float rounding can
+    # show there at 1e-4 (lr = 2e-3; a wrong episode-end value moves them by ~1e-2)
+    for p, ref in zip(params, ref_params, strict=True):
+        torch.testing.assert_close(p, ref, rtol=1e-3, atol=2e-4)
+    # the parameters moved: the comparison is not between two untrained networks
+    moved = max((p - q).abs().max().item() for p, q in zip(params, initial, strict=True))
+    assert moved > 1e-3
+
+
+@pytest.fixture(scope="module")
+def collected():
+    """One CIMORL batch ``[2 envs, 10 steps]`` (two episodes per env) and its loss."""
+    algo, collector = _build("algo=cimorl")
+    batch = next(iter(collector))
+    collector.shutdown()
+    batch.set(("next", "agents", "weights"), batch["agents", "weights"])
+    return batch, algo.losses["agents"]
+
+
+def _reference_values(loss, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The straightforward pass: the whole critic on the root and on the ``next`` entries."""
+    critic = loss.critic_network
+    with torch.no_grad():
+        value = critic(batch.clone(False))["agents", "state_value"]
+        next_value = critic(batch["next"].clone(False))["agents", "state_value"]
+    return value, next_value
+
+
+def test_the_encoder_runs_once_per_observation_plus_each_episode_end(collected):
+    batch, loss = collected
+    rows = []
+    encoder = loss.critic_network.module[0]
+    handle = encoder.register_forward_hook(lambda m, args, out: rows.append(out.numel()))
+    try:
+        value, next_value = shared_critic_values(loss.critic_network, batch, loss.tensor_keys.value)
+    finally:
+        handle.remove()
+    envs, steps = batch.shape  # [2, 10]: two episodes of 5 steps per env
+    assert rows == [envs * steps, envs * 2]  # root observations, then the two episode ends
+    ref_value, ref_next = _reference_values(loss, batch)
+    torch.testing.assert_close(value, ref_value)
+    torch.testing.assert_close(next_value, ref_next)
+
+
+def test_next_weights_and_a_next_observation_unlike_the_following_one_are_kept(collected):
+    batch, loss = collected[0].clone(), collected[1]
+    # the bootstrap value reads the next weights, not the following step's weights
+    batch.set(("next", "agents", "weights"), batch["agents", "weights"].flip(-1))
+    # a mid-episode next observation that is not the following root one is encoded on its own
+    velocity = ("next", "agents", "observation", "velocity")
+    batch.get(velocity)[0, 1] += 0.5
+    ref_value, ref_next = _reference_values(loss, batch)
+    value, next_value = shared_critic_values(loss.critic_network, batch, loss.tensor_keys.value)
+    torch.testing.assert_close(value, ref_value)
+    torch.testing.assert_close(next_value, ref_next)
+    assert not torch.allclose(next_value[:, :-1], value[:, 1:])  # the weights matter
+
+
+def test_a_critic_of_another_form_is_left_to_the_estimator(collected):
+    batch, loss = collected
+    head_only = loss.critic_network.module[1]
+    assert shared_critic_values(head_only, batch, loss.tensor_keys.value) is None
