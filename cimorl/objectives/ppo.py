@@ -329,11 +329,14 @@ class MultiObjectivePPOLoss(LossModule):
         value_key = self.tensor_keys.value
         tensordict.set(value_key, values[0])
         tensordict.set(("next", *as_tuple(value_key)), values[1])
-        network, estimator.value_network = estimator.value_network, None
-        try:  # the estimator reads the values written above instead of calling its network
+        # the estimator reads the values written above instead of calling its network; TorchRL
+        # keeps the network in __dict__ (not a submodule, so it is not saved twice): so here
+        network = estimator.__dict__["value_network"]
+        estimator.__dict__["value_network"] = None
+        try:
             estimator(tensordict)
         finally:
-            estimator.value_network = network
+            estimator.__dict__["value_network"] = network
         return tensordict
 
     def _estimator_takes_values(self, estimator: ValueEstimatorBase, td: TensorDictBase) -> bool:

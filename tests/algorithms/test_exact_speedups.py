@@ -132,3 +132,11 @@ def test_a_critic_of_another_form_is_left_to_the_estimator(collected):
     batch, loss = collected
     head_only = loss.critic_network.module[1]
     assert shared_critic_values(head_only, batch, loss.tensor_keys.value) is None
+
+
+def test_the_given_values_leave_the_estimator_and_the_state_dict_as_they_were(collected):
+    batch, loss = collected[0].clone(), collected[1]
+    keys, network = set(loss.state_dict()), loss.value_estimator.value_network
+    loss.compute_advantage(batch)
+    assert set(loss.state_dict()) == keys  # the critic is not saved a second time
+    assert loss.value_estimator.value_network is network
