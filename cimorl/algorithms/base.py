@@ -78,6 +78,15 @@ class Algorithm(abc.ABC):
             if value < 1:
                 raise ConfigError(f"{name} must be >= 1, got {value}")
 
+    def compile_update(self) -> None:
+        """Run the update's forward and backward through ``torch.compile`` (``experiment.compile``).
+
+        Algorithms without a compiled update refuse it, naming the flag to turn off.
+        """
+        raise ConfigError(
+            f"{type(self).__name__} has no compiled update: set experiment.compile=false"
+        )
+
     @property
     def frames_per_batch(self) -> int:
         """Frames the collector gathers per iteration (the config's ``frames_per_batch``)."""

@@ -133,6 +133,11 @@ class MOMAPPOMulti(Algorithm):
             config, num_envs=num_envs, max_steps=max_steps, total_frames=total_frames
         )
 
+    def compile_update(self) -> None:
+        """Every member's update through ``torch.compile``."""
+        for member in self.members:
+            member.compile_update()
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One update of the active member; the next member takes over after its share."""
         row = self.members[self.active].update(batch)

@@ -11,7 +11,8 @@ and its acting parts.
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
+import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +32,7 @@ from cimorl.errors import ConfigError
 from cimorl.modules import CIMORLModules, make_modules
 from cimorl.objectives import ParetoArchive
 
-__all__ = ["PPOAlgorithm", "PPOConfig"]
+__all__ = ["CompiledLoss", "PPOAlgorithm", "PPOConfig"]
 
 #: the parts of :class:`~cimorl.modules.AgentNetworks` that hold parameters
 _NETWORK_PARTS = ("encoder", "critic_encoder", "head", "value_head", "weights")
@@ -82,6 +83,35 @@ class PPOConfig(AlgorithmConfig):
         check_range("algo.archive_capacity", self.archive_capacity, 1)
         check_choice("algo.deviation", self.deviation, ("range", "paper"))
         check_range("algo.deviation_floor", self.deviation_floor, 0.0)
+
+
+class CompiledLoss:
+    """A loss module's forward through ``torch.compile``, or its eager forward once compiling fails.
+
+    The first call compiles (graph breaks fall back to Python inside the compiled function);
+    when compiling raises (no C++ toolchain, an unsupported op), a ``RuntimeWarning`` names the
+    error and this and every later call run the eager module, so a run never stops for it. An
+    error of the loss itself is raised again by the eager call.
+    """
+
+    def __init__(self, loss: LossModule, compiler: Callable[..., Any] = torch.compile) -> None:
+        self.loss = loss
+        self.compiled: Callable[..., Any] | None = compiler(loss)
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.compiled is not None:
+            try:
+                return self.compiled(tensordict)
+            except Exception as err:  # any compiler failure: run eagerly
+                self.compiled = None
+                warnings.warn(
+                    f"experiment.compile: torch.compile of {type(self.loss).__name__} failed "
+                    f"({type(err).__name__}: {str(err).strip().splitlines()[0][:300]}); the "
+                    "update runs eagerly",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+        return self.loss(tensordict)
 
 
 class PPOAlgorithm(Algorithm):
@@ -148,6 +178,8 @@ class PPOAlgorithm(Algorithm):
             loss.make_value_estimator(gamma=c.gamma, lmbda=c.lmbda)
             self.losses[group] = loss.to(self.device)
         self.archive.to(self.device)
+        #: what the update calls per group: the losses, or their compiled forwards
+        self.loss_fns: dict[str, Callable[[TensorDictBase], TensorDictBase]] = dict(self.losses)
         self.params = self.parameters()
         self.param_groups = self.network_parameters()
         self.optimiser = torch.optim.Adam(
@@ -298,10 +330,19 @@ class PPOAlgorithm(Algorithm):
         row["archive_selected"] = int(self.archive.assignment()[0].unique().numel())
         return row
 
+    def compile_update(self) -> None:
+        """Every loss's forward (and so the update's backward) through ``torch.compile``.
+
+        The values are those of the eager update to float rounding; each minibatch shape
+        compiles once (the first update pays for it). A failing compiler warns and runs eagerly
+        (:class:`CompiledLoss`).
+        """
+        self.loss_fns = {g: CompiledLoss(loss) for g, loss in self.losses.items()}
+
     def _minibatch_loss(self, minibatch: TensorDictBase, sums: dict[str, float]) -> torch.Tensor:
         """Sum of every group's ``loss_*``; every output is added to ``sums`` (floats)."""
         total: Any = 0.0
-        for loss in self.losses.values():
+        for loss in self.loss_fns.values():
             out = loss(minibatch)
             for key, value in out.items():
                 if key.startswith("loss_"):

@@ -81,6 +81,8 @@ class ExperimentConfig:
     plots: bool = MISSING  # draw the run's figures (front, objectives, ...); false: metrics only
     stop_after: int | None = None  # stop after this many iterations (tests of resume)
     objective: str = MISSING  # the final metric the app returns (what a sweep maximises)
+    compile: bool = False  # torch.compile the update's losses (forward and backward)
+    threads: str = "auto"  # torch threads: auto (1 for minibatches < 1000, else torch's) | count
 
 
 @dataclass

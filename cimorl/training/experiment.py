@@ -60,6 +60,7 @@ from cimorl.training.report import (
     write_metrics,
 )
 from cimorl.training.seeding import rng_state, seed_everything, set_rng_state
+from cimorl.training.threads import set_threads
 from cimorl.training.trainer import LoopState, Trainer, training_returns
 from cimorl.training.validation import check_output_dir, check_resumable, validate_train_config
 
@@ -121,6 +122,7 @@ class Experiment:
                 f"({algo_cfg.num_eval_weights}): the evaluation weights are the first points of w*"
             )
         self.resume_state = self._load_resume(x.resume) if x.resume else None
+        set_threads(x.threads, getattr(algo_cfg, "minibatch_size", None))
         seed_everything(cfg.seed)
         self.make_env = make_env_factory(e, x.device)
         self.base_env = self.make_env(e.num_envs, cfg.seed)
@@ -133,6 +135,8 @@ class Experiment:
             total_iterations=self.total_iterations,
             device=x.device,
         )
+        if x.compile:
+            self.algorithm.compile_update()
         self.env = TransformedEnv(self.base_env, Compose(*self.algorithm.transforms))
         k = self.algorithm.num_objectives
         if x.ref_point is not None and len(x.ref_point) not in (1, k):

@@ -1,6 +1,8 @@
-"""The training speed-ups change nothing beyond float rounding: one critic encoder pass for GAE."""
+"""The training speed-ups change nothing beyond float rounding: GAE's critic pass, compile."""
 
 from __future__ import annotations
+
+import warnings
 
 import pytest
 import torch
@@ -8,7 +10,9 @@ from _common import SMALL_TEAMS, make_cfg
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, TransformedEnv
 
-from cimorl.algorithms import build_algorithm
+from cimorl.algorithms import MOMIX, Algorithm, build_algorithm
+from cimorl.algorithms.ppo import CompiledLoss
+from cimorl.errors import ConfigError
 from cimorl.objectives.ppo import MultiObjectivePPOLoss
 from cimorl.objectives.value import shared_critic_values
 from cimorl.training import make_env_factory
@@ -140,3 +144,43 @@ def test_the_given_values_leave_the_estimator_and_the_state_dict_as_they_were(co
     loss.compute_advantage(batch)
     assert set(loss.state_dict()) == keys  # the critic is not saved a second time
     assert loss.value_estimator.value_network is network
+
+
+def test_a_failing_compiler_warns_once_and_the_eager_loss_runs(collected):
+    batch, loss = collected
+    minibatch = batch.reshape(-1)[:4]
+
+    def broken(_):
+        raise RuntimeError("no C++ compiler found\nmore lines")
+
+    compiled = CompiledLoss(loss, compiler=lambda module: broken)
+    with pytest.warns(RuntimeWarning, match=r"experiment.compile: .*no C\+\+ compiler found"):
+        out = compiled(minibatch)
+    torch.testing.assert_close(out["loss_critic"], loss(minibatch)["loss_critic"])
+    assert compiled.compiled is None  # later calls go straight to the eager loss
+    compiled(minibatch)
+
+
+def test_an_algorithm_without_a_compiled_update_refuses_the_flag():
+    with pytest.raises(ConfigError, match=r"experiment\.compile=false"):
+        Algorithm.compile_update(object.__new__(MOMIX))
+
+
+@pytest.mark.integration
+def test_a_compiled_update_matches_the_eager_one(monkeypatch):
+    torch._dynamo.reset()
+    rows, params = [], []
+    for compiled in (False, True):
+        algo, collector = _build("algo=cimorl")
+        if compiled:
+            algo.compile_update()
+        batch = next(iter(collector))
+        collector.shutdown()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)  # a fallback would not test compile
+            rows.append(algo.update(batch))
+        params.append([p.detach().clone() for p in algo.params])
+    for key in rows[0]:
+        assert rows[1][key] == pytest.approx(rows[0][key], rel=1e-4, abs=1e-5), key
+    for p, ref in zip(params[1], params[0], strict=True):
+        torch.testing.assert_close(p, ref, rtol=1e-3, atol=2e-4)

@@ -23,3 +23,8 @@ plots: true
 # the final metric cimorl-train returns, what a sweep (hydra/sweeper=optuna) maximises:
 # expected_utility_conditioned | expected_utility | hypervolume (docs/training.md)
 objective: expected_utility_conditioned
+# torch.compile of the update's losses (forward and backward): same results to float rounding,
+# the first update pays for compiling (docs/benchmarks.md, "Training throughput")
+compile: false
+# torch's threads: auto (1 for minibatches below 1000 samples, else torch's default) or a count
+threads: auto
