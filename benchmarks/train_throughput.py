@@ -1,6 +1,7 @@
 """Training throughput: CIMORL's update against a plain TorchRL MAPPO update on the same batch size.
 
-Run: ``python benchmarks/train_throughput.py [--iterations 2] [--threads 1] [--preset paper]``.
+Run: ``python benchmarks/train_throughput.py [--iterations 2] [--threads 1] [--preset paper]
+[--profile] [--compile]``.
 
 For the preset's config (``paper``: the training-parameter table, 8 envs x 250 steps = 2000
 frames, 6 epochs of minibatches of 200; ``throughput``: ``docs/benchmarks.md``), one process
@@ -149,8 +150,14 @@ def mappo_reference(
     return update
 
 
-def measure(algo: str, overrides: list[str], iterations: int) -> dict[str, float]:
-    """Seconds per iteration of collection, prepare and the epochs, for ``algo`` on the preset."""
+def measure(
+    algo: str, overrides: list[str], iterations: int, compile_update: bool = False
+) -> dict[str, float]:
+    """Seconds per iteration of collection, prepare and the epochs, for ``algo`` on the preset.
+
+    ``compile_update``: the update's losses through ``torch.compile`` (``experiment.compile``);
+    ``"first"`` is the warm-up update, which pays for compiling.
+    """
     with initialize_config_module("cimorl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"algo={algo}", "experiment.progress=false", *overrides])
     torch.manual_seed(0)
@@ -165,8 +172,13 @@ def measure(algo: str, overrides: list[str], iterations: int) -> dict[str, float
         auto_register_policy_transforms=False,
         **algorithm.collector_kwargs(),
     )
+    if compile_update:
+        algorithm.compile_update()
     batches = iter(collector)
-    algorithm.update(next(batches))  # warm-up
+    first = next(batches)
+    t0 = time.perf_counter()
+    algorithm.update(first)  # warm-up (and compilation)
+    first_s = time.perf_counter() - t0
     times = {"collect": 0.0, "prepare": 0.0, "epochs": 0.0}
     for _ in range(iterations):
         t0 = time.perf_counter()
@@ -182,6 +194,7 @@ def measure(algo: str, overrides: list[str], iterations: int) -> dict[str, float
         times["epochs"] += (t3 - t2) - (t2 - t1)
     collector.shutdown()
     out = {k: v / iterations for k, v in times.items()}
+    out["first"] = first_s
     out["frames"] = frames
     out["epochs_n"], out["minibatch"] = cfg.algo.epochs, cfg.algo.minibatch_size
     return out
@@ -241,12 +254,18 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument(
+        "--compile", action="store_true", help="torch.compile the update (experiment.compile)"
+    )
     parser.add_argument("overrides", nargs="*", help="more Hydra overrides")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     register_configs()
     overrides = [*PRESETS[args.preset], *args.overrides]
-    results = {algo: measure(algo, overrides, args.iterations) for algo in ("cimorl", "momappo")}
+    results = {
+        algo: measure(algo, overrides, args.iterations, args.compile)
+        for algo in ("cimorl", "momappo")
+    }
     ref = results["cimorl"]
     reference = mappo_reference(int(ref["frames"]), int(ref["epochs_n"]), int(ref["minibatch"]))
     mappo = _timed(reference, max(1, args.iterations))
@@ -255,14 +274,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         f"{args.threads} thread(s), preset {args.preset}: {int(ref['frames'])} frames/iteration, "
         f"{int(ref['epochs_n'])} epochs of minibatches of {int(ref['minibatch'])}"
     )
-    print(
+    head = (
         f"{'':28}{'collect s':>10}{'prepare s':>10}{'epochs s':>10}{'x MAPPO':>9}{'frames/s':>10}"
     )
+    print(f"{head}{'first update s':>16}" + (" (compiles)" if args.compile else ""))
     for algo, r in results.items():
         total = r["collect"] + r["prepare"] + r["epochs"]
         print(
             f"{algo:28}{r['collect']:>10.3f}{r['prepare']:>10.3f}{r['epochs']:>10.3f}"
-            f"{r['epochs'] / mappo:>9.2f}{r['frames'] / total:>10.0f}"
+            f"{r['epochs'] / mappo:>9.2f}{r['frames'] / total:>10.0f}{r['first']:>16.2f}"
         )
     print(f"{'plain TorchRL MAPPO (epochs)':28}{'':>20}{mappo:>10.3f}{1.0:>9.2f}")
     print(
