@@ -96,21 +96,28 @@ class CompiledLoss:
 
     def __init__(self, loss: LossModule, compiler: Callable[..., Any] = torch.compile) -> None:
         self.loss = loss
-        self.compiled: Callable[..., Any] | None = compiler(loss)
+        self.compiled: Callable[..., Any] | None = None
+        try:
+            self.compiled = compiler(loss)
+        except Exception as err:  # torch.compile itself unavailable: run eagerly
+            self._fall_back(err)
+
+    def _fall_back(self, err: Exception) -> None:
+        self.compiled = None
+        lines = str(err).strip().splitlines() or [""]
+        warnings.warn(
+            f"experiment.compile: torch.compile of {type(self.loss).__name__} failed "
+            f"({type(err).__name__}: {lines[0][:300]}); the update runs eagerly",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.compiled is not None:
             try:
                 return self.compiled(tensordict)
             except Exception as err:  # any compiler failure: run eagerly
-                self.compiled = None
-                warnings.warn(
-                    f"experiment.compile: torch.compile of {type(self.loss).__name__} failed "
-                    f"({type(err).__name__}: {str(err).strip().splitlines()[0][:300]}); the "
-                    "update runs eagerly",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
+                self._fall_back(err)
         return self.loss(tensordict)
 
 

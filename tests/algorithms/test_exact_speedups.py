@@ -159,6 +159,15 @@ def test_a_failing_compiler_warns_once_and_the_eager_loss_runs(collected):
     torch.testing.assert_close(out["loss_critic"], loss(minibatch)["loss_critic"])
     assert compiled.compiled is None  # later calls go straight to the eager loss
     compiled(minibatch)
+    # torch.compile itself unavailable: the same
+    with pytest.warns(RuntimeWarning, match=r"experiment.compile: .*no inductor"):
+        unavailable = CompiledLoss(loss, compiler=lambda module: broken_import())
+    assert unavailable.compiled is None
+    torch.testing.assert_close(unavailable(minibatch)["loss_critic"], out["loss_critic"])
+
+
+def broken_import():
+    raise ImportError("no inductor")
 
 
 def test_an_algorithm_without_a_compiled_update_refuses_the_flag():
@@ -167,19 +176,22 @@ def test_an_algorithm_without_a_compiled_update_refuses_the_flag():
 
 
 @pytest.mark.integration
-def test_a_compiled_update_matches_the_eager_one(monkeypatch):
+def test_a_compiled_update_matches_the_eager_one():
     torch._dynamo.reset()
     rows, params = [], []
-    for compiled in (False, True):
-        algo, collector = _build("algo=cimorl")
-        if compiled:
-            algo.compile_update()
-        batch = next(iter(collector))
-        collector.shutdown()
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", RuntimeWarning)  # a fallback would not test compile
+    with warnings.catch_warnings():
+        # torch's own deprecations while it imports and traces are not errors of the update
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback would not test compile
+        for compiled in (False, True):
+            algo, collector = _build("algo=cimorl")
+            if compiled:
+                algo.compile_update()
+                assert all(isinstance(f, CompiledLoss) for f in algo.loss_fns.values())
+            batch = next(iter(collector))
+            collector.shutdown()
             rows.append(algo.update(batch))
-        params.append([p.detach().clone() for p in algo.params])
+            params.append([p.detach().clone() for p in algo.params])
     for key in rows[0]:
         assert rows[1][key] == pytest.approx(rows[0][key], rel=1e-4, abs=1e-5), key
     for p, ref in zip(params[1], params[0], strict=True):
