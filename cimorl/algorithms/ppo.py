@@ -94,11 +94,12 @@ class CompiledLoss:
     error of the loss itself is raised again by the eager call.
     """
 
-    def __init__(self, loss: LossModule, compiler: Callable[..., Any] = torch.compile) -> None:
+    def __init__(self, loss: LossModule, compiler: Callable[..., Any] | None = None) -> None:
+        """``compiler``: what compiles the module (``torch.compile`` when ``None``)."""
         self.loss = loss
         self.compiled: Callable[..., Any] | None = None
         try:
-            self.compiled = compiler(loss)
+            self.compiled = (compiler or torch.compile)(loss)
         except Exception as err:  # torch.compile itself unavailable: run eagerly
             self._fall_back(err)
 
