@@ -184,6 +184,7 @@ def test_an_algorithm_without_a_compiled_update_refuses_the_flag():
 
 
 @pytest.mark.integration
+@pytest.mark.timeout(900)  # compiling the losses took 207-297 s on a loaded 2-core machine
 def test_a_compiled_update_matches_the_eager_one():
     torch._dynamo.reset()
     rows, params = [], []
