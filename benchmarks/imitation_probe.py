@@ -82,7 +82,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--steps", type=int, default=1500, help="regression steps")
     p.add_argument("--batch", type=int, default=256, help="frames per regression step")
     p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--envs", type=int, default=32, help="envs of scripted data (x max-steps frames)")
+    p.add_argument(
+        "--envs", type=int, default=32, help="envs of scripted data (x max-steps frames)"
+    )
     p.add_argument("--eval-envs", type=int, default=16, help="evaluation starts")
     p.add_argument("--max-steps", type=int, default=250)
     p.add_argument("--reference", choices=("absolute", "relative"), default="absolute")
@@ -125,7 +127,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'':10s}" + "".join(f"{n:>14s}" for n in names))
     for name, values in rows.items():
         print(f"{name:10s}" + "".join(f"{float(v):14.3f}" for v in values))
-    return {"losses": out["losses"], "normalised": {n: list(map(float, v)) for n, v in rows.items()}}
+    return {
+        "losses": out["losses"],
+        "normalised": {n: list(map(float, v)) for n, v in rows.items()},
+    }
 
 
 if __name__ == "__main__":
