@@ -275,21 +275,8 @@ class ResourceEncoder(_ObjectiveEncoder):
         return self._finish([deliver, self.collision(own), self.connectivity(own)])
 
 
-class LeanResourceEncoder(ResourceEncoder):
-    """The lean encoder of the resource scenario: :class:`ResourceEncoder`'s layout, one layer each.
-
-    ``Φ_s = Σ_j m_j tanh(A rel_j + a)`` and ``Φ_k = Σ_types tanh(b x + c)`` of ``set_features``
-    (no φ2: the heads' first layer is linear), and every objective's ``g`` is one
-    ``Linear + tanh`` to F features. Per agent it costs ~4.7k multiply-adds and ~450 tanh
-    against ~72k and ~2.4k for the paper's sizes; it keeps the invariances (teammates and
-    resource types are summed, consumers are rows of one shared ``g``) and the masking.
-
-    Args:
-        dim, features, normalisation: as :class:`ResourceEncoder`.
-        hidden: accepted so every encoder has one signature; the lean encoder has no hidden
-            layers (``model.hidden`` still sizes the actor and critic heads).
-        set_features: the size of each set's Φ.
-    """
+class _Lean:
+    """The lean form of a scenario encoder: its constructor with one layer per set and objective."""
 
     def __init__(
         self,
@@ -310,6 +297,23 @@ class LeanResourceEncoder(ResourceEncoder):
             head_hidden=(),
             readout=False,
         )
+
+
+class LeanResourceEncoder(_Lean, ResourceEncoder):
+    """The lean encoder of the resource scenario: :class:`ResourceEncoder`'s layout, one layer each.
+
+    ``Φ_s = Σ_j m_j tanh(A rel_j + a)`` and ``Φ_k = Σ_types tanh(b x + c)`` of ``set_features``
+    (no φ2: the heads' first layer is linear), and every objective's ``g`` is one
+    ``Linear + tanh`` to F features. Per agent it costs ~4.7k multiply-adds and ~450 tanh
+    against ~72k and ~2.4k for the paper's sizes; it keeps the invariances (teammates and
+    resource types are summed, consumers are rows of one shared ``g``) and the masking.
+
+    Args:
+        dim, features, normalisation: as :class:`ResourceEncoder`.
+        hidden: accepted so every encoder has one signature; the lean encoder has no hidden
+            layers (``model.hidden`` still sizes the actor and critic heads).
+        set_features: the size of each set's Φ.
+    """
 
 
 class AttackDefendEncoder(_ObjectiveEncoder):
@@ -386,7 +390,7 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         return self._finish([attack, self.defend(defend_in)])
 
 
-class LeanAttackDefendEncoder(AttackDefendEncoder):
+class LeanAttackDefendEncoder(_Lean, AttackDefendEncoder):
     """The lean encoder of the attacker–defender scenario: :class:`AttackDefendEncoder`'s layout, one layer each.
 
     Every set (teammates, each opponent team, all opponents) is ``Σ_j m_j tanh(A x_j + a)`` of
@@ -399,26 +403,6 @@ class LeanAttackDefendEncoder(AttackDefendEncoder):
             layers (``model.hidden`` still sizes the actor and critic heads).
         set_features: the size of each set's Φ.
     """
-
-    def __init__(
-        self,
-        dim: int = 2,
-        features: int = 32,
-        hidden: Sequence[int] = (32, 32),
-        normalisation: Normalisation = "minmax",
-        *,
-        set_features: int = 16,
-    ) -> None:
-        super().__init__(
-            dim,
-            features,
-            hidden,
-            normalisation,
-            set_features=set_features,
-            set_hidden=(),
-            head_hidden=(),
-            readout=False,
-        )
 
 
 class FlatEncoder(_ObjectiveEncoder):
