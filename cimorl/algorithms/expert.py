@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from omegaconf import MISSING
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
@@ -23,6 +24,7 @@ from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig
 from cimorl.algorithms.registry import register
 from cimorl.errors import ConfigError
 from cimorl.experts import MOMPPI, MONTS, ExpertPolicy, Planner, ScriptedExpert
+from cimorl.objectives.ppo_terms import expert_distance, masked_reduce
 
 __all__ = [
     "CIMORLExpert",
@@ -47,12 +49,16 @@ class ExpertConfig:
     risk: float = MISSING  # p of the risk-sensitive V_max (several groups only; the paper: 0.5)
     max_states: int = MISSING  # imagined states (MPPI) / tree nodes (MONTS) in memory at most
     std: float = 0.1  # scripted: the expert's standard deviation (expert_scale)
+    # expert-only minibatch steps after each update while alpha* < 1 (DAgger on the batch's own
+    # states, weighted by 1 - alpha*): the imitation a scripted guide needs (docs/experts.md)
+    imitation_steps: int = 0
 
     def check(self) -> None:
         """A ``ValueError`` naming the first bad field (called by the algorithm's config: the
         schema builds this dataclass with every field still missing)."""
         check_choice("algo.expert.kind", self.kind, ("mppi", "monts", "scripted"))
         check_range("algo.expert.std", self.std, 0.0, low_open=True)
+        check_range("algo.expert.imitation_steps", self.imitation_steps, 0)
         check_range("algo.expert.samples", self.samples, 1)
         check_range("algo.expert.horizon", self.horizon, 1)
         check_range("algo.expert.temperature", self.temperature, 0.0, low_open=True)
@@ -148,6 +154,44 @@ class ExpertTrained:
             batch.set(loss.tensor_keys.expert_loc, planned[g, "expert_loc"])
             batch.set(loss.tensor_keys.expert_scale, planned[g, "expert_scale"])
         return batch
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """The base update, then ``algo.expert.imitation_steps`` expert-only steps (``loss_imitation``)."""
+        row = super().update(batch)
+        steps = self.config.expert.imitation_steps
+        alpha = float(next(iter(self.losses.values())).alpha)
+        if steps and alpha < 1.0:
+            row["loss_imitation"] = self.imitate(batch, steps, 1.0 - alpha)
+        return row
+
+    def imitate(self, batch: TensorDictBase, steps: int, scale: float = 1.0) -> float:
+        """``steps`` minibatch steps of ``scale * expert_coeff * E[||mu* - mu||^2 + ||sigma* -
+        sigma||^2]`` (Eq. (12)'s expert term alone) on ``batch``'s frames; the mean loss."""
+        c = self.config
+        data = batch.reshape(-1)
+        total = 0.0
+        for _ in range(steps):
+            idx = torch.randint(data.shape[0], (min(c.minibatch_size, data.shape[0]),))
+            minibatch = data[idx]
+            loss = 0.0
+            for g, m in self.modules.items():
+                keys = self.losses[g].tensor_keys
+                acted = m.acting(minibatch.select(*m.acting.in_keys, strict=False).clone(False))
+                distance = expert_distance(
+                    minibatch[keys.expert_loc],
+                    minibatch[keys.expert_scale],
+                    acted[g, "loc"],
+                    acted[g, "scale"],
+                )  # [M, N]
+                mask = minibatch.get(keys.agent_mask, None)
+                loss = loss + masked_reduce(distance, "mean", mask)
+            loss = scale * c.expert_coeff * loss
+            self.optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.param_groups["actor"], c.max_grad_norm)
+            self.optimiser.step()
+            total += float(loss.detach())
+        return total / steps
 
 
 @dataclass

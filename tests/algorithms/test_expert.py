@@ -116,7 +116,9 @@ def test_a_multi_process_collector_trains_with_the_expert(tmp_path):
 
 def test_guided_training_starts_on_the_script_and_hands_over_to_ppo():
     """``algo=cimorl_guided``: expert_loc is the scripted action; alpha* goes 0 -> 1 (guide)."""
-    cfg, env, algo = build("algo=cimorl_guided", "algo.guide_fraction=0.5")
+    cfg, env, algo = build(
+        "algo=cimorl_guided", "algo.guide_fraction=0.5", "algo.expert.imitation_steps=0"
+    )
     assert isinstance(algo, CIMORLExpert) and isinstance(algo.expert, ScriptedExpert)
     batch = collect(env, algo)
     with torch.no_grad():
@@ -131,3 +133,24 @@ def test_guided_training_starts_on_the_script_and_hands_over_to_ppo():
         alphas.append(float(algo.losses["agents"].alpha))
         assert (out["loss_expert"] > 0) == (alphas[-1] < 1)
     assert alphas == [0.0, 1.0, 1.0]
+
+
+def test_imitation_steps_fit_the_policy_to_the_expert_on_the_batch():
+    """``algo.expert.imitation_steps``: expert-only steps that shrink ||mu* - mu|| on the batch."""
+    _, env, algo = build("algo=cimorl_guided", "algo.expert.imitation_steps=2")
+    batch = collect(env, algo)
+    with torch.no_grad():
+        algo.prepare(batch)
+
+    def distance() -> float:
+        with torch.no_grad():
+            acted = algo.modules["agents"].acting(batch.clone())
+        return float((acted["agents", "loc"] - batch["agents", "expert_loc"]).pow(2).mean())
+
+    before = distance()
+    loss = algo.imitate(batch, 40)
+    assert loss > 0 and distance() < 0.7 * before
+    row = algo.update(collect(env, algo))  # alpha* = 0 at the first iteration: it imitates
+    assert row["loss_imitation"] > 0
+    with pytest.raises(ConfigError, match=r"algo\.expert\.imitation_steps"):
+        build("algo=cimorl_guided", "algo.expert.imitation_steps=-1")

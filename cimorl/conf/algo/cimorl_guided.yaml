@@ -14,3 +14,4 @@ guide_fraction: 0.5
 expert:
   kind: scripted
   std: 0.1
+  imitation_steps: 400  # DAgger on each batch while the guide lasts (benchmarks/imitation_probe.py)

@@ -10,3 +10,4 @@ std_floor: 0.05
 risk: 0.5
 max_states: 65536
 std: 0.1  # scripted: the expert's standard deviation
+imitation_steps: 0  # expert-only minibatch steps after each update while alpha* < 1
