@@ -1,6 +1,8 @@
-# CIMORL guided by the scenario's scripted controller: the expert term first (alpha* 0 -> 1 over
-# the first half of the run), then PPO alone, so that the policy starts from the script's safe,
-# delivering behaviour and the weights move it from there (docs/experts.md, "Guided training").
+# CIMORL guided by the scenario's scripted controller: the expert term fades as PPO takes over
+# (alpha* 0 -> 1 over algo.guide_fraction of the run) and 400 DAgger steps per batch fit the
+# policy to the script on its own states, so that it starts from the script's safe, delivering
+# behaviour and the weights move it from there (docs/experts.md, "Guided training"). The
+# measured recipe adds model.action_reference=relative model.action_reach=1.0.
 defaults:
   - cimorl
   - /_schema/algo/cimorl_expert@_here_
@@ -10,7 +12,7 @@ name: cimorl_guided
 algorithm: cimorl_expert
 use_expert: true
 expert_schedule: guide
-guide_fraction: 0.5
+guide_fraction: 1.0  # the imitation fades over the whole run (0.5: PPO alone undid it, docs/benchmarks.md)
 expert:
   kind: scripted
   std: 0.1
