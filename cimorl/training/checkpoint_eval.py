@@ -294,10 +294,7 @@ def evaluate_checkpoint(
         "stability": stability,
         "files": {k: None if v is None else str(v) for k, v in files.items()},
     }
-    result["files"]["metrics"] = str(out / FILES["metrics"])
-    result = to_jsonable(result)
-    (out / FILES["metrics"]).write_text(json.dumps(result, indent=2))
-    return result
+    return _write_metrics(out, result)
 
 
 def _plot_regions(env: Any, state: TensorDictBase) -> list[dict[str, Any]]:
@@ -519,6 +516,11 @@ def evaluate_scripted(
         "episode": episode,
         "files": {k: None if v is None else str(v) for k, v in files.items()},
     }
+    return _write_metrics(out, result)
+
+
+def _write_metrics(out: Path, result: dict[str, Any]) -> dict[str, Any]:
+    """``result`` (with its own path under ``files``) as ``out/metrics.json``; the JSON-able dict."""
     result["files"]["metrics"] = str(out / FILES["metrics"])
     result = to_jsonable(result)
     (out / FILES["metrics"]).write_text(json.dumps(result, indent=2))
