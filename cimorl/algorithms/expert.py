@@ -88,13 +88,12 @@ def build_expert(
         gamma=gamma, std_floor=config.std_floor, max_states=config.max_states, risk=config.risk
     )
     if config.kind == "scripted":
-        if scenario.scripted_policy() is None:
-            raise ConfigError(
-                f"algo.expert.kind=scripted: {type(scenario).__name__} has no scripted controller"
+        try:
+            return ScriptedExpert(
+                scenario, policies, archive, gamma, std=config.std, max_states=config.max_states
             )
-        return ScriptedExpert(
-            scenario, policies, archive, gamma, std=config.std, max_states=config.max_states
-        )
+        except ValueError as err:  # no scripted controller: a config error of algo.expert.kind
+            raise ConfigError(f"algo.expert.kind=scripted: {err}") from err
     if config.kind == "mppi":
         return MOMPPI(
             scenario,
