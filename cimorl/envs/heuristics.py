@@ -5,7 +5,7 @@ policy (0 on the normalised scale) and the scenario's scripted controller. Both 
 are **decentralised**: each agent acts from its own ``(group, "observation")`` only (no
 ``"state"``, no adjacency, no other agent's observation), as a deployed policy would. They are
 ``TensorDictModuleBase`` modules that write ``(group, "action")``, so they run wherever a policy
-runs (``evaluate_fixed_weights``, collectors, matches); they ignore the objective weights.
+runs (``evaluate_fixed_weights``, collectors, matches); the reference ones ignore the objective weights (``ResourceHeuristic(preference>0)`` is weight-aware).
 
 * :class:`ResourceHeuristic`: fly to the nearest consumer that still demands what I carry, else
   hold; step away from a teammate that is too close; do not fly out of reach of the last teammate
@@ -61,7 +61,11 @@ class ResourceHeuristic(TensorDictModuleBase):
 
     1. **target**: the nearest consumer k whose ``consumers/resources`` entry is non-zero (it
        still demands something i carries: the entry is ``sd_ik (so_i + de_k)``); its position is
-       ``position - consumers/rel_pos[k]``. With nothing left to deliver, i regroups
+       ``position - consumers/rel_pos[k]``. With ``preference > 0`` and the agent's
+       ``(group, "weights")`` in the input, "nearest" is measured as ``|p_i - ds_k| / r_k^p``
+       with ``r_k = w_k / mean_j w_j`` over the delivery objectives (the first ``K`` weights,
+       one per consumer): a weight favouring consumer k's deliveries sends agents there from
+       farther away; uniform delivery weights give the plain nearest consumer. With nothing left to deliver, i regroups
        (``regroup=True``: flies to the centroid of the teammates it senses, or to the arena's
        centre when it senses none, where busy teammates pass) or holds its position.
     2. **connectivity** (``keep_range`` set): when the nearest sensed teammate is farther than
@@ -70,7 +74,8 @@ class ResourceHeuristic(TensorDictModuleBase):
     3. **collision avoidance**: a teammate closer than ``avoid_radius`` overrides both: i steps
        ``avoid_step`` directly away from the close teammates (nearer ones weigh more).
 
-    The result is clipped to [-1, 1]. The objective weights are ignored.
+    The result is clipped to [-1, 1]. With ``preference=0`` (the default, the reference every
+    run reports) the objective weights are ignored.
 
     Args:
         group: the group whose ``(group, "observation")`` is read and ``(group, "action")``
@@ -83,6 +88,9 @@ class ResourceHeuristic(TensorDictModuleBase):
             default ``comm_range`` of 1.
         regroup: what an agent with nothing left to deliver does: ``True`` flies to its sensed
             teammates' centroid (a relay for the others' links), ``False`` holds.
+        preference: how strongly the delivery weights bend the choice of consumer (the exponent
+            ``p`` above, ``>= 0``); 0 ignores the weights. A weight-aware script is a front of
+            its own: the guide of ``algo=cimorl_guided`` uses it (docs/experts.md).
 
     Examples:
         >>> from cimorl.envs import ResourceAssignmentEnv
@@ -99,11 +107,15 @@ class ResourceHeuristic(TensorDictModuleBase):
         avoid_step: float = 0.3,
         keep_range: float | None = 0.9,
         regroup: bool = True,
+        preference: float = 0.0,
     ) -> None:
         super().__init__()
         for name, value in (("avoid_radius", avoid_radius), ("avoid_step", avoid_step)):
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
+        if not preference >= 0:  # also rejects NaN
+            raise ValueError(f"preference must be >= 0, got {preference}")
+        self.preference = float(preference)
         if keep_range is not None and not keep_range > 0:
             raise ValueError(f"keep_range must be > 0 or None, got {keep_range}")
         self.group = group
@@ -121,12 +133,29 @@ class ResourceHeuristic(TensorDictModuleBase):
         ]
         self.out_keys = [(group, "action")]
 
+    def _distance(self, tensordict: TensorDictBase, rel: torch.Tensor) -> torch.Tensor:
+        """``[*B, N, K]`` distance to each consumer, divided by its weight ratio ``r_k^p``."""
+        dist = rel.norm(dim=-1)
+        weights = tensordict.get((self.group, "weights"), None) if self.preference else None
+        if weights is None:
+            return dist
+        k = rel.shape[-2]
+        if weights.shape[:-1] != dist.shape[:-1] or weights.shape[-1] < k:
+            raise ValueError(
+                f"ResourceHeuristic: ({self.group!r}, 'weights') has shape "
+                f"{tuple(weights.shape)}, expected {(*dist.shape[:-1], '>=' + str(k))} "
+                "(one weight per consumer first)"
+            )
+        w = weights[..., :k].clamp_min(0.0)
+        ratio = w / w.mean(-1, keepdim=True).clamp_min(_EPS)  # 1 for uniform delivery weights
+        return dist / ratio.clamp_min(1e-3).pow(self.preference)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get((self.group, "observation"))
         position = obs["position"]  # [*B, N, d]
         rel = obs["consumers", "rel_pos"]  # [*B, N, K, d], p_i - ds_k
         wanted = obs["consumers", "resources"].abs().sum(-1) > 0  # [*B, N, K]
-        dist = rel.norm(dim=-1).masked_fill(~wanted, float("inf"))
+        dist = self._distance(tensordict, rel).masked_fill(~wanted, float("inf"))
         nearest = dist.argmin(-1, keepdim=True)  # [*B, N, 1]
         chosen = rel.gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, rel.shape[-1]))
         target = position - chosen.squeeze(-2)

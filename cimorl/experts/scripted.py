@@ -31,6 +31,9 @@ class ScriptedExpert(Planner):
         archive: the Pareto archive (unused: the script does not score plans).
         gamma: discount (unused; checked like every planner's).
         std: the expert's standard deviation, ``> 0``.
+        preference: ``> 0`` makes the script weight-aware (the script's own ``preference``,
+            :class:`~cimorl.envs.heuristics.ResourceHeuristic`): each agent's weights bend its
+            choice, so the guide is a front, not one point. Refused for a script without it.
         max_states: states scripted per call at most (chunks, as every planner).
 
     Examples:
@@ -56,6 +59,7 @@ class ScriptedExpert(Planner):
         std: float = 0.1,
         max_states: int = 1 << 16,
         risk: float = 0.5,
+        preference: float = 0.0,
     ) -> None:
         super().__init__(scenario, policies, archive, gamma, risk)
         script = scenario.scripted_policy()
@@ -66,6 +70,15 @@ class ScriptedExpert(Planner):
             )
         if not std > 0.0:  # also rejects NaN
             raise ValueError(f"{self.name}: std must be > 0, got {std}")
+        if not preference >= 0.0:
+            raise ValueError(f"{self.name}: preference must be >= 0, got {preference}")
+        if preference > 0.0:
+            if not hasattr(script, "preference"):
+                raise ValueError(
+                    f"{self.name}: {type(script).__name__} ignores the weights (it has no "
+                    f"'preference'); preference={preference} needs a weight-aware script"
+                )
+            script.preference = float(preference)
         self.script, self.std = script, float(std)
         self.max_states = self._check_int("max_states", max_states)
         self.per_env = 1
@@ -74,7 +87,13 @@ class ScriptedExpert(Planner):
         """:meth:`__call__` on a flat batch ``[E]``: one scripted step of every env."""
         obs = self.scenario.observe(state)  # {g: [E, N] observation}
         td = TensorDict(
-            {g: TensorDict({"observation": obs[g]}, batch_size=obs[g].batch_size) for g in obs},
+            {
+                g: TensorDict(
+                    {"observation": obs[g], **({"weights": weights[g]} if g in weights else {})},
+                    batch_size=obs[g].batch_size,
+                )
+                for g in obs
+            },
             batch_size=state.batch_size,
             device=state.device,
         )

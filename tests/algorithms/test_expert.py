@@ -135,6 +135,23 @@ def test_guided_training_starts_on_the_script_and_hands_over_to_ppo():
     assert alphas == [0.0, 1.0, 1.0]
 
 
+def test_a_weight_aware_guide_reads_each_agents_weights():
+    """``algo.expert.preference > 0``: expert_loc is the weight-aware script on the batch's weights."""
+    _, env, algo = build("algo=cimorl_guided", "algo.expert.preference=1.0")
+    batch = collect(env, algo)
+    with torch.no_grad():
+        algo.prepare(batch)
+    script = scenario_of(env).scripted_policy()
+    blind = script(batch.select(("agents", "observation")).clone())["agents", "action"]
+    script.preference = 1.0
+    keys = [("agents", "observation"), ("agents", "weights")]
+    aware = script(batch.select(*keys).clone())["agents", "action"]
+    torch.testing.assert_close(batch["agents", "expert_loc"], aware)
+    assert not torch.equal(aware, blind)  # the batch's weights do move the guide
+    with pytest.raises(ConfigError, match=r"algo\.expert\.preference"):
+        build("algo=cimorl_guided", "algo.expert.preference=-0.5")
+
+
 def test_imitation_steps_fit_the_policy_to_the_expert_on_the_batch():
     """``algo.expert.imitation_steps``: expert-only steps that shrink ||mu* - mu|| on the batch."""
     _, env, algo = build("algo=cimorl_guided", "algo.expert.imitation_steps=2")

@@ -33,6 +33,26 @@ def test_the_resource_script_beats_random_on_every_objective_it_can(one_thread):
     assert script[deliveries + 1] >= random[deliveries + 1] - 1e-6  # connectivity kept
 
 
+def test_the_weight_aware_script_delivers_more_to_the_favoured_consumer(one_thread):
+    """``preference > 0``: a weight favouring consumer k raises k's deliveries over the reference."""
+    make_env = lambda n: ResourceAssignmentEnv(num_envs=n, seed=0)  # noqa: E731
+    k = make_env(1).scenario.num_objectives
+    favour = torch.full((2, k), 0.02)
+    favour[0, 0] = favour[1, 1] = 1.0 - 0.02 * (k - 1)  # consumer 1, then consumer 2
+    weights = torch.cat([torch.full((1, k), 1.0 / k), favour])  # [3, K]
+
+    def returns(policy) -> torch.Tensor:
+        return evaluate_fixed_weights(make_env, policy, weights, 250, seed=0, episodes=8)["returns"]
+
+    blind, aware = returns(ResourceHeuristic()), returns(ResourceHeuristic(preference=1.0))
+    torch.testing.assert_close(aware[0], blind[0])  # uniform delivery weights: nearest consumer
+    assert aware[1, 0] > blind[1, 0] and aware[2, 1] > blind[2, 1], (aware, blind)
+    with pytest.raises(ValueError, match=r"'weights'\) has shape"):
+        ResourceHeuristic(preference=1.0)(
+            make_env(2).reset().set(("agents", "weights"), torch.ones(2, 5, 2))
+        )
+
+
 def _poisoned(td, group: str, agent: int):
     """``td`` with every observation entry of agents other than ``agent`` replaced by noise."""
     out = td.clone()
@@ -81,6 +101,7 @@ def test_the_attack_defend_script_beats_random_in_a_match(one_thread):
         (lambda: ResourceHeuristic(avoid_radius=0), "avoid_radius must be > 0, got 0"),
         (lambda: ResourceHeuristic(keep_range=-1.0), "keep_range must be > 0 or None, got -1.0"),
         (lambda: AttackDefendHeuristic(rush=1.5), r"rush must be in \[0, 1\], got 1.5"),
+        (lambda: ResourceHeuristic(preference=-1.0), "preference must be >= 0, got -1.0"),
     ],
 )
 def test_bad_parameters_are_named(make, message):

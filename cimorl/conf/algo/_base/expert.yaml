@@ -11,3 +11,4 @@ risk: 0.5
 max_states: 65536
 std: 0.1  # scripted: the expert's standard deviation
 imitation_steps: 0  # expert-only minibatch steps after each update while alpha* < 1
+preference: 0.0  # scripted: > 0 makes the guide weight-aware (ResourceHeuristic preference)
