@@ -532,9 +532,9 @@ def interval(values: list[float]) -> tuple[float, float | None]:
         raise ValueError("interval needs at least one value")
     if x.size == 1:
         return float(x[0]), None
-    from scipy.stats import t
+    from scipy.special import stdtrit  # Student's t quantile (scipy.stats imports 5x slower)
 
-    half = float(t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    half = float(stdtrit(x.size - 1, 0.975) * x.std(ddof=1) / math.sqrt(x.size))
     return float(x.mean()), half
 
 
@@ -669,7 +669,8 @@ def plot_curves(out: Path, study: dict[str, list[Path]], names: list[str]) -> Pa
 
     k = len(names)
     cols = math.ceil(k / 2)
-    fig = Figure(figsize=(4.2 * cols, 6.4), layout="constrained")
+    fig = Figure(figsize=(4.2 * cols, 6.4))
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.08, top=0.9, hspace=0.38, wspace=0.3)
     axes = np.asarray(fig.subplots(2, cols, squeeze=False)).reshape(-1)
     scripts: list[np.ndarray] = []
     for c, (config, runs) in enumerate(study.items()):
@@ -692,7 +693,8 @@ def plot_curves(out: Path, study: dict[str, list[Path]], names: list[str]) -> Pa
             continue
         ax.set_title(f"{names[i]}, at its weight")
         ax.set_xlabel("frames")
-        ax.set_ylabel("normalised return")
+        if i % cols == 0:
+            ax.set_ylabel("normalised return")
     handles, labels = axes[0].get_legend_handles_labels()
     unique = dict(zip(labels, handles, strict=True))
     axes[0].legend(unique.values(), unique.keys(), fontsize=8)
@@ -702,12 +704,19 @@ def plot_curves(out: Path, study: dict[str, list[Path]], names: list[str]) -> Pa
 
 
 def summarise_study(
-    out: Path, study: dict[str, list[str]], seeds: list[int]
+    out: Path, study: dict[str, list[str]], seeds: list[int], exclude: frozenset[str] = frozenset()
 ) -> dict[str, dict[str, Any]]:
-    """The finished runs of each config, aggregated over seeds (configs with none left out)."""
+    """The finished runs of each config, aggregated over seeds (configs with none left out).
+
+    ``exclude``: ``config/seed<k>`` labels not to read (jobs refused for other overrides).
+    """
     configs = {}
     for name in study:
-        runs = [out / name / f"seed{s}" for s in seeds if finished(out / name / f"seed{s}")]
+        runs = [
+            out / name / f"seed{s}"
+            for s in seeds
+            if finished(out / name / f"seed{s}") and f"{name}/seed{s}" not in exclude
+        ]
         if runs:
             configs[name] = {**aggregate([run_summary(r) for r in runs]), "dirs": runs}
     return configs
@@ -882,7 +891,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out.mkdir(parents=True, exist_ok=True)
         (out / "study.json").write_text(json.dumps({"configs": study, "seeds": seeds}, indent=2))
         statuses, failures = run_jobs(jobs, args.jobs)
-    configs = summarise_study(out, study, seeds)
+    configs = summarise_study(out, study, seeds, frozenset(failures))
     for name, agg in configs.items():
         for run in agg["dirs"]:
             result = read_run(run, sample=args.sample)
