@@ -288,12 +288,12 @@ def run_jobs(jobs: list[Job], parallel: int = 1) -> tuple[dict[str, str], dict[s
 def _spawn(job: Job) -> subprocess.Popen:
     """``job`` in its own Python process, one OpenMP thread, its output in ``seed<k>.log``."""
     job.out.parent.mkdir(parents=True, exist_ok=True)
-    log = (job.out.parent / f"seed{job.seed}.log").open("w")
     print(f"[study] {job.label} started: {' '.join(job.overrides)}", flush=True)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--job", str(job.out)]
     cmd += ["--job-config", job.config, "--job-seed", str(job.seed), "--", *job.overrides]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    with (job.out.parent / f"seed{job.seed}.log").open("w") as log:  # the child keeps its copy
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 # ---------------------------------------------------------------------------- one run's numbers

@@ -71,7 +71,7 @@ SMOKE = {
         "--out",
         "{tmp}/run",
     ],
-    # {tmp}: the test's temporary folder; TINY's sizes, two evaluations
+    # {tmp}: the test's temporary folder; TINY's sizes, two evaluations, a final one on 16 starts
     "quality_run": [
         "--frames",
         "40",
@@ -102,19 +102,27 @@ def test_benchmark_runs(name, capsys, tmp_path, tiny_checkpoints):
 
 @pytest.mark.integration
 def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
-    """The checks follow the run's files: a doctored run that meets every criterion holds all."""
+    """The checks follow the run's final evaluation: a doctored one that meets every criterion
+    holds all (and the curves' evaluations, ``evaluations``, are not what they read)."""
     import json
 
     module = _load("quality_run")
-    run = tmp_path / "run"
-    module.main([a.format(tmp=tmp_path) for a in SMOKE["quality_run"]])
+    run = tmp_path / "run" / "default" / "seed0"  # a study of one config, "default", seed 0
+    study = module.main([a.format(tmp=tmp_path) for a in SMOKE["quality_run"]])
+    assert study["jobs"] == {"default/seed0": "trained"} and "| default | 1 |" in (
+        capsys.readouterr().out
+    )
+    module.main(["--read", str(run), "--sample"])
     printed = capsys.readouterr().out
     assert "held:" in printed and "final checkpoint with sampled actions" in printed
+    assert "targets held:" in printed
     metrics = json.loads((run / "metrics.json").read_text())
     k = len(metrics["summary"]["objectives"])
     weights = metrics["summary"]["weights"]
-    last = metrics["evaluations"][-1]
-    start = metrics["evaluations"][0]["normalised_returns"]
+    ends = metrics["final_evaluations"]
+    assert ends["final"]["episodes"] == 16  # the final evaluation, not the curves' 2 starts
+    last = ends["final"]
+    start = ends["initial"]["normalised_returns"]
     # every objective better than at the start, by a weight-dependent 0.3-wide spread
     last["normalised_returns"] = [
         [s + 0.5 + 0.3 * i / (len(weights) - 1) for s in row] for i, row in enumerate(start)
@@ -123,6 +131,8 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
         np.asarray(metrics["summary"]["bounds"][b]) for b in ("low_discounted", "high_discounted")
     )
     last["critic_front"] = [(low + (high - low) * i / 4).tolist() for i in range(5)]  # 5 points
+    metrics["evaluations"][-1]["normalised_returns"] = start  # the curves' last: no gain there
+    metrics["evaluations"][-1]["critic_front"] = [low.tolist()]
     (run / "metrics.json").write_text(json.dumps(metrics))
     rows = (run / "metrics.csv").read_text().splitlines()
     header = rows[0].split(",")
