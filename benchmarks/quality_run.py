@@ -11,9 +11,11 @@ API) in ``OUT/<config>/seed<k>/``::
 
 ``--study NAME=override override ...`` (repeatable; ``NAME`` alone: no overrides) or ``--study
 FILE`` (YAML or JSON: ``{name: [overrides]}``, a string of overrides or null per name); without
-``--study`` one config, ``default``. Overrides after the options (``[overrides]``) apply to every
-config, a config's own win over them, ``--seeds`` over both; ``--frames`` and ``--eval-every``
-set ``experiment.total_frames`` and ``experiment.eval_every`` when given (else the preset's).
+``--study`` one config, ``default``. Overrides after the options (after ``--`` when the last
+option is ``--study``, which would take them as its own) apply to every config, a config's own
+win over them, ``--seeds`` over both; ``--frames``, ``--eval-every`` and
+``--threads`` set ``experiment.total_frames``, ``experiment.eval_every`` and
+``experiment.threads`` when given (else the config's).
 
 **Resumable**: a job whose ``metrics.json`` holds ``final_evaluations`` is skipped; a job killed
 mid-way resumes from its ``checkpoint.pt`` (``experiment.resume``: the run continues exactly,
@@ -851,7 +853,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--eval-every", type=int, help="experiment.eval_every (default: the config's)"
     )
     parser.add_argument("--out", type=Path, default=Path("outputs/quality"))
-    parser.add_argument("--threads", type=int, default=1, help="experiment.threads of every job")
+    parser.add_argument("--threads", type=int, help="experiment.threads (default: the config's)")
     parser.add_argument("--jobs", type=int, default=1, help="jobs at once, each in its own process")
     parser.add_argument("--read", type=Path, help="only read: a study's OUT, or one run directory")
     parser.add_argument(
@@ -884,7 +886,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     statuses: dict[str, str] = {}
     failures: dict[str, str] = {}
     if args.read is None:
-        base = [f"experiment.threads={args.threads}"]
+        base = [] if args.threads is None else [f"experiment.threads={args.threads}"]
         base += [] if args.frames is None else [f"experiment.total_frames={args.frames}"]
         base += [] if args.eval_every is None else [f"experiment.eval_every={args.eval_every}"]
         jobs = study_jobs(out, study, seeds, merge_overrides(base, args.overrides))
