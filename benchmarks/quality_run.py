@@ -217,6 +217,15 @@ def check_record(job: Job) -> None:
         )
 
 
+def _refused(job: Job) -> bool:
+    """Whether :func:`check_record` refuses ``job``."""
+    try:
+        check_record(job)
+    except ValueError:
+        return True
+    return False
+
+
 def run_job(job: Job) -> str:
     """Train, resume or skip ``job``: ``"skipped"``, ``"resumed"`` or ``"trained"``."""
     check_record(job)
@@ -337,14 +346,20 @@ def criteria(run: Path, *, deliveries: int | None = None) -> dict[str, Any]:
         hist = np.array([[float(r[f"j_max_hist_{i}"]) for i in range(k)] for r in rows[tenth:]])
         share = hist.mean(0) if len(hist) else np.zeros(k)
     spread = end.max(0) - end.min(0)
-    critic_points = _distinct(last["critic_front"], metrics["summary"]["bounds"])
+    critic_points = (  # None: a method without a critic front
+        _distinct(last["critic_front"], metrics["summary"]["bounds"])
+        if "critic_front" in last
+        else None
+    )
     checks = {
         "deliveries improve at their favouring weight": all(g > 0 for g in delivery_gain),
         "collision improves": bool(end[:, COLLISION].mean() > start[:, COLLISION].mean()),
         "no objective holds j_max > 60% after the first tenth": (
             None if share is None else bool(share.max() <= 0.6)
         ),
-        "critic front has >= 5 points after k-means": critic_points >= 5,
+        "critic front has >= 5 points after k-means": (
+            None if critic_points is None else critic_points >= 5
+        ),
         "spread >= 0.2 on at least half of the objectives": int((spread >= 0.2).sum()) >= k / 2,
     }
     return {
@@ -575,7 +590,13 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
         mean[ref] = {
             key: np.mean([r[ref][key] for r in runs], axis=0).tolist() for key in first[ref]
         }
-    return {"runs": len(runs), "seeds": [r["seed"] for r in runs], "mean": mean, "interval": stats}
+    return {
+        "runs": len(runs),
+        "seeds": [r["seed"] for r in runs],
+        "episodes": sorted({r["episodes"] for r in runs}),
+        "mean": mean,
+        "interval": stats,
+    }
 
 
 def _cell(stat: tuple[float, float | None] | None) -> str:
@@ -727,7 +748,11 @@ def summarise_study(
 def write_study(out: Path, configs: dict[str, dict[str, Any]]) -> str:
     """``OUT/study.md`` and ``OUT/curves.png``; the Markdown (also printed)."""
     first = next(iter(configs.values()))
-    episodes = run_summary(first["dirs"][0])["episodes"]
+    starts = {n: a["episodes"] for n, a in configs.items()}
+    if len({json.dumps(e) for e in starts.values()}) == 1:
+        episodes = "/".join(map(str, first["episodes"]))
+    else:  # configs evaluated on other numbers of starts: not one comparison
+        episodes = ", ".join(f"{n}: {'/'.join(map(str, e))}" for n, e in starts.items())
     text = "\n".join(
         [
             f"# Quality study: {', '.join(configs)}",
@@ -823,6 +848,19 @@ def read_run(run: Path, *, sample: bool = False) -> dict[str, Any]:
     return result
 
 
+def record_study(out: Path, study: dict[str, list[str]], seeds: list[int]) -> None:
+    """Add ``study``'s configs and ``seeds`` to ``OUT/study.json`` (what ``--read OUT`` reads).
+
+    Several processes may share one OUT, each with its own configs: the record keeps them all.
+    """
+    saved = out / "study.json"
+    data = json.loads(saved.read_text()) if saved.exists() else {"configs": {}, "seeds": []}
+    data["configs"].update(study)
+    data["seeds"] = sorted({*data["seeds"], *seeds})
+    out.mkdir(parents=True, exist_ok=True)
+    saved.write_text(json.dumps(data, indent=2))
+
+
 def _recorded_study(out: Path) -> tuple[dict[str, list[str]], list[int]]:
     """The configs and seeds of the study under ``out`` (its ``study.json``, else its folders)."""
     saved = out / "study.json"
@@ -869,7 +907,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"[study] {args.job_config}/seed{args.job_seed}: {status}")
         return {"status": status}
     if args.read is not None and (args.read / "metrics.json").exists():
-        result = read_run(args.read, sample=args.sample)
+        try:
+            result = read_run(args.read, sample=args.sample)
+        except ValueError as err:  # a run that did not finish, or predates its final evaluation
+            parser.error(str(err))
         print(report(result))
         return result
 
@@ -891,18 +932,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         base += [] if args.eval_every is None else [f"experiment.eval_every={args.eval_every}"]
         jobs = study_jobs(out, study, seeds, merge_overrides(base, args.overrides))
         out.mkdir(parents=True, exist_ok=True)
-        (out / "study.json").write_text(json.dumps({"configs": study, "seeds": seeds}, indent=2))
+        refused = {j.config for j in jobs if _refused(j)}  # kept out of the record
+        record_study(out, {n: o for n, o in study.items() if n not in refused}, seeds)
         statuses, failures = run_jobs(jobs, args.jobs)
     configs = summarise_study(out, study, seeds, frozenset(failures))
     for name, agg in configs.items():
         for run in agg["dirs"]:
             result = read_run(run, sample=args.sample)
-            held = sum(bool(v) for v in result["checks"].values())
-            done = sum(h for h, _, _ in result.get("targets", {}).values())
+            checks = [v for v in result["checks"].values() if v is not None]
+            done = [h for h, _, _ in result.get("targets", {}).values()]
             label = f"{name}/{run.name}"
             print(
-                f"[study] {label} ({statuses.get(label, 'read')}): criteria held {held} of "
-                f"{len(result['checks'])}, targets held {done} of {len(result.get('targets', {}))}"
+                f"[study] {label} ({statuses.get(label, 'read')}): criteria held {sum(checks)} of "
+                f"{len(checks)}, targets held {sum(done)} of {len(done)}"
             )
     if failures:
         print("[study] failed jobs (rerun to retry):", file=sys.stderr)

@@ -283,6 +283,14 @@ def test_finished_jobs_are_skipped_and_killed_ones_resume_or_restart(study, tmp_
     result = study.main(argv)
     assert calls == [] and set(result["failed"]) == {"a/seed0", "a/seed1"}
     assert "delete the directory" in result["failed"]["a/seed0"]
+    assert set(result["configs"]) == {"b"}  # a's runs are not read as the new a
+    # another process's configs on the same OUT: the record keeps both for --read
+    assert study.main(["--out", str(out), "--study", "c", "--seeds", "0"])["jobs"] == {
+        "c/seed0": "trained"
+    }
+    recorded = json.loads((out / "study.json").read_text())["configs"]
+    assert recorded == {"a": ["algo.policy_signal=j_max"], "b": [], "c": []}
+    assert set(study.main(["--read", str(out)])["configs"]) == {"a", "b", "c"}
 
 
 @pytest.mark.integration
