@@ -970,4 +970,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    sys.exit(1 if main().get("failed") else 0)
+    from cimorl.errors import Interrupted
+
+    try:
+        outcome = main()
+    except Interrupted as stop:  # Ctrl-C or SIGTERM: the job saved its checkpoint
+        print(f"[study] {stop}; the same command resumes the study", file=sys.stderr)
+        sys.exit(128 + stop.signum)
+    sys.exit(1 if outcome.get("failed") else 0)
