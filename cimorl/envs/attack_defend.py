@@ -88,7 +88,10 @@ class AttackDefendScenario(Scenario):
     counter-clockwise. :meth:`regions` gives the home regions.
 
     State (batch ``*B``): ``pos``/``vel`` [T, n, dim], ``alive`` [T, n] bool, ``home`` [T, dim]
-    (home-region centres), ``step_count`` [] int64.
+    (home-region centres), ``step_count`` [] int64; optionally ``present`` [T, n] bool (a partial
+    world of :meth:`state_from_observation`: an absent agent is not alive there, so it is inert
+    and invisible, but the episode's termination counts it as possibly alive; without it every
+    agent is present).
 
     Examples:
         >>> scenario = AttackDefendScenario(AttackDefendConfig())
@@ -121,6 +124,8 @@ class AttackDefendScenario(Scenario):
         self._opp = torch.tensor([[(s + 1 + m) % t for m in range(t - 1)] for s in range(t)])
         # safe-area slots of team s: its opponents in objective order, then itself  [T, T]
         self._areas = torch.cat([self._opp, torch.arange(t).unsqueeze(-1)], -1)
+        # the slot of absolute team u in team s's slot order: areas[s, slot_of[s, u]] = u  [T, T]
+        self._slot_of = self._areas.argsort(-1)
         # others[i] = teammates j != i in index order: the teammate slots  [n, n-1]
         self._others = torch.tensor(
             [[j for j in range(n) if j != i] for i in range(n)], dtype=torch.int64
@@ -187,6 +192,120 @@ class AttackDefendScenario(Scenario):
             "opponents/rel_pos": LeafSpec((t - 1, n, d), low=-2.0, high=2.0),
             "opponents/mask": LeafSpec((t - 1, n), torch.bool),
         }
+
+    @property
+    def local_state_leaves(self) -> dict[str, LeafSpec]:
+        """What agent i of team s knows (``docs/experts.md``, "Decentralised experts"): its own
+        position, velocity, ``alive`` flag and the step; the absolute positions and velocities of
+        the teammates (slots as in the observation) and opponents (cyclic order) that it senses,
+        with the observation's masks (within ``sensing_radius`` and alive: the destroyed are
+        invisible, so a mask is also the sensed agent's alive flag; zero elsewhere)."""
+        c = self.config
+        t, n, d = c.n_teams, c.n_agents, c.dim
+        return {
+            "position": LeafSpec((d,), low=-1.0, high=1.0),
+            "velocity": LeafSpec((d,)),
+            "alive": LeafSpec((), torch.bool),
+            "step_count": LeafSpec((), torch.int64, low=0),
+            "teammates/position": LeafSpec((n - 1, d), low=-1.0, high=1.0),
+            "teammates/velocity": LeafSpec((n - 1, d)),
+            "teammates/mask": LeafSpec((n - 1,), torch.bool),
+            "opponents/position": LeafSpec((t - 1, n, d), low=-1.0, high=1.0),
+            "opponents/velocity": LeafSpec((t - 1, n, d)),
+            "opponents/mask": LeafSpec((t - 1, n), torch.bool),
+        }
+
+    def local_state(
+        self, state: TensorDictBase, observation: Mapping[str, TensorDictBase] | None = None
+    ) -> dict[str, TensorDict]:
+        """Each team's ``[*B, n]`` of :attr:`local_state_leaves` (gathers, no loop over agents)."""
+        c = self.config
+        t, n = c.n_teams, c.n_agents
+        obs = observation or self.observe(state)
+        pos, vel, batch = state["pos"], state["vel"], state.batch_size  # [*B, T, n, d]
+        dev = pos.device
+        others, opp = self._others.to(dev), self._opp.to(dev)
+        groups = self.group_names
+        mates = torch.stack([obs[g]["teammates", "mask"] for g in groups], -3)  # [*B,T,n,n-1]
+        opps = torch.stack([obs[g]["opponents", "mask"] for g in groups], -4)  # [*B,T,n,T-1,n]
+        seen_mates = mates.unsqueeze(-1).to(pos.dtype)
+        seen_opps = opps.unsqueeze(-1).to(pos.dtype)
+        local = TensorDict(
+            {
+                "position": pos,
+                "velocity": vel,
+                "alive": state["alive"],
+                "step_count": state["step_count"][..., None, None].expand(*batch, t, n).clone(),
+                "teammates": {
+                    "position": pos[..., others, :] * seen_mates,
+                    "velocity": vel[..., others, :] * seen_mates,
+                    "mask": mates,
+                },
+                "opponents": {
+                    "position": pos[..., opp, :, :].unsqueeze(-4) * seen_opps,
+                    "velocity": vel[..., opp, :, :].unsqueeze(-4) * seen_opps,
+                    "mask": opps,
+                },
+            },
+            batch_size=(*batch, t, n),
+            device=state.device,
+        )
+        return self._by_group(local, len(batch))
+
+    def state_from_observation(self, local_state: Mapping[str, TensorDictBase]) -> TensorDict:
+        """Every agent's partial world ``[*B, T n]`` (world ``s n + i``: agent i of team s):
+        itself, and the teammates and opponents it senses, alive at their sensed states; every
+        other agent absent (``present`` and ``alive`` False, at the origin, at rest); the homes
+        are the scenario's fixed centres."""
+        batch = self.check_local_state(local_state, f"{type(self).__name__}.state_from_observation")
+        c = self.config
+        t, n, d = c.n_teams, c.n_agents, c.dim
+        ls = torch.stack([local_state[g] for g in self.group_names], len(batch))  # [*B, T, n]
+        own = ls["position"]
+        dev = own.device
+        rows = torch.arange(n, device=dev)
+        diag, slots = (rows, rows), (rows.unsqueeze(-1), self._others.to(dev))
+        lead = (*batch, t, n)  # world (s, i)
+
+        def team(mine: torch.Tensor, theirs: torch.Tensor, tail) -> torch.Tensor:
+            """The own team ``[*B, T, n(world), n(agent), *tail]``: i itself, its sensed mates."""
+            out = mine.new_zeros(*lead, n, *tail)
+            rest = (slice(None),) * len(tail)
+            out[(..., *slots, *rest)] = theirs
+            out[(..., *diag, *rest)] = mine
+            return out
+
+        def absolute(slot_first: torch.Tensor, tail) -> torch.Tensor:
+            """``[*B, T, n, T(slot), n, *tail]`` in slot order -> absolute team order."""
+            index = self._slot_of.to(dev)[
+                (slice(None), None, slice(None)) + (None,) * (1 + len(tail))
+            ]
+            index = index.expand(*slot_first.shape)
+            return slot_first.gather(-2 - len(tail), index)
+
+        def world(key: str, own_value: torch.Tensor, tail) -> torch.Tensor:
+            mates = team(own_value, ls["teammates", key], tail)
+            both = torch.cat(
+                [ls["opponents", key], mates.unsqueeze(-2 - len(tail))], -2 - len(tail)
+            )
+            return absolute(both, tail).flatten(len(batch), len(batch) + 1)
+
+        me = ls["alive"]
+        present = world("mask", torch.ones_like(me), ())
+        alive = world("mask", me, ())
+        home = self._home.to(dev).expand(*batch, t * n, t, d)
+        return TensorDict(
+            {
+                "pos": world("position", own, (d,)),
+                "vel": world("velocity", ls["velocity"], (d,)),
+                "alive": alive,
+                "home": home.clone(),
+                "step_count": ls["step_count"].flatten(len(batch), len(batch) + 1),
+                "present": present,
+            },
+            batch_size=(*batch, t * n),
+            device=ls.device,
+        )
 
     def reward_bounds(self) -> tuple[list[float], list[float]]:
         c = self.config
@@ -275,7 +394,7 @@ class AttackDefendScenario(Scenario):
         hit = (dist < c.destroy_radius) & enemy & a.unsqueeze(-1) & a.unsqueeze(-2)
         alive = alive & ~hit.any(-1).unflatten(-1, (t, n))
         vel = torch.where(alive.unsqueeze(-1), vel, torch.zeros_like(vel))
-        return TensorDict(
+        new = TensorDict(
             {
                 "pos": pos,
                 "vel": vel,
@@ -286,6 +405,10 @@ class AttackDefendScenario(Scenario):
             batch_size=state.batch_size,
             device=state.device,
         )
+        present = state.get("present", None)
+        if present is not None:
+            new["present"] = present
+        return new
 
     def observe(self, state: TensorDictBase) -> dict[str, TensorDict]:
         geo = self._geometry(state)
@@ -311,7 +434,12 @@ class AttackDefendScenario(Scenario):
         return obs, self._by_group(adj, -3), self._by_group(rew, -3)
 
     def terminated(self, state: TensorDictBase) -> torch.Tensor:
-        return state["alive"].any(-1).sum(-1) < 2
+        """Fewer than two teams with an agent alive (or, in a partial world, absent: unknown)."""
+        alive = state["alive"]
+        present = state.get("present", None)
+        if present is not None:
+            alive = alive | ~present
+        return alive.any(-1).sum(-1) < 2
 
     def agent_mask(self, state: TensorDictBase) -> dict[str, torch.Tensor]:
         return self._by_group(state["alive"], -2)
@@ -448,6 +576,7 @@ class AttackDefendEnv(ScenarioEnv):
         seed: int | None = None,
         validate_actions: bool = True,
         config: AttackDefendConfig | None = None,
+        local_state: bool = False,
         **options,
     ) -> None:
         super().__init__(
@@ -456,6 +585,7 @@ class AttackDefendEnv(ScenarioEnv):
             device,
             seed,
             validate_actions,
+            local_state,
         )
 
 
@@ -483,8 +613,13 @@ class AttackDefendParallelEnv(ScenarioParallelEnv):
         device: str = "cpu",
         config: AttackDefendConfig | None = None,
         keep_inactive: bool = False,
+        local_state: bool = False,
         **options,
     ) -> None:
         super().__init__(
-            _scenario(config, options, type(self).__name__), flatten, device, keep_inactive
+            _scenario(config, options, type(self).__name__),
+            flatten,
+            device,
+            keep_inactive,
+            local_state,
         )

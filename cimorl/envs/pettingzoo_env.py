@@ -59,11 +59,19 @@ class ScenarioParallelEnv(ParallelEnv):
     Observations are built by :meth:`~cimorl.envs.scenario.Scenario.observation_from_state`, as
     in the TorchRL face. Actions are numpy arrays cast to ``float32`` (gymnasium's ``Box`` convention).
 
+    With ``local_state=True`` (scenarios that have one) every agent's ``infos`` holds
+    ``"local_state"``: what the vehicle knows of the world
+    (:meth:`~cimorl.envs.scenario.Scenario.local_state`, for decentralised experts), one flat
+    ``float32`` vector laid out by ``local_state_layout()`` (leaves flattened C-order, booleans and
+    counts as numbers; a flat vector because TorchRL's wrapper turns each info entry into one
+    tensor); :meth:`local_state_from_info` turns stacked vectors back into the TensorDict.
+
     Args:
         scenario: the scenario core.
         flatten: flat ``Box`` observations (``True``) or the structured ``Dict``.
         device: where the core computes.
         keep_inactive: keep destroyed agents in play, frozen, with zero rewards (above).
+        local_state: put each agent's local state in its ``infos`` (above).
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "name": "cimorl_scenario_v0"}
@@ -74,9 +82,11 @@ class ScenarioParallelEnv(ParallelEnv):
         flatten: bool = True,
         device: str = "cpu",
         keep_inactive: bool = False,
+        local_state: bool = False,
     ) -> None:
         super().__init__()
         self.scenario = scenario
+        self.local_state = bool(local_state) and bool(scenario.local_state_leaves)
         self.flatten = flatten
         self.keep_inactive = keep_inactive
         self.device = torch.device(device)
@@ -95,6 +105,7 @@ class ScenarioParallelEnv(ParallelEnv):
             size = int(np.prod(leaf.shape)) if leaf.shape else 1
             self._layout[name] = slice(start, start + size)
             start += size
+        self._local_layout = _layout(scenario.local_state_leaves)
         if flatten:
             low = np.concatenate(
                 [
@@ -139,6 +150,30 @@ class ScenarioParallelEnv(ParallelEnv):
         """Which slice of the flat observation holds which leaf (shapes in ``observation_leaves``)."""
         return dict(self._layout)
 
+    def local_state_layout(self) -> dict[str, slice]:
+        """Which slice of ``infos[agent]["local_state"]`` holds which leaf (``local_state_leaves``)."""
+        return dict(self._local_layout)
+
+    def local_state_from_info(self, flat: Any) -> TensorDict:
+        """The local-state TensorDict ``[*B]`` (leaves of their own dtypes) of flat vectors
+        ``[*B, L]`` (``infos[agent]["local_state"]`` stacked, e.g. a group's ``[n, L]``)."""
+        flat = torch.as_tensor(np.asarray(flat), device=self.device)
+        leaves = self.scenario.local_state_leaves
+        size = sum(sl.stop - sl.start for sl in self._local_layout.values())
+        if flat.ndim < 1 or flat.shape[-1] != size:
+            raise ValueError(
+                f"local_state_from_info: expected vectors [..., {size}] (local_state_layout()), "
+                f"got shape {tuple(flat.shape)}"
+            )
+        batch = flat.shape[:-1]
+        out = TensorDict({}, batch_size=batch, device=self.device)
+        for name, sl in self._local_layout.items():
+            leaf = leaves[name]
+            value = flat[..., sl].reshape(*batch, *leaf.shape)
+            value = value.round().to(leaf.dtype) if not leaf.dtype.is_floating_point else value
+            out.set(tuple(name.split("/")), value.to(leaf.dtype))
+        return out
+
     @property
     def core_state(self) -> TensorDict | None:
         """The privileged simulator state, batch ``[1]`` (what the TorchRL face calls ``"state"``)."""
@@ -176,7 +211,8 @@ class ScenarioParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents) if self.keep_inactive else self._alive_agents(view)
         obs = self._observations(view)
         self._last_obs = dict(obs)  # an agent out of play from the start keeps the scenario's
-        return obs, {a: {} for a in self.agents}
+        infos = self._infos(state, view, self.agents)
+        return obs, infos
 
     def step(self, actions: dict[str, Any]):
         if self._state is None:
@@ -216,7 +252,7 @@ class ScenarioParallelEnv(ParallelEnv):
         else:
             terminations = {a: (ended and not truncated) or a not in alive for a in acting}
         truncations = {a: truncated for a in acting}
-        infos = {a: {} for a in acting}
+        infos = self._infos(state, view, acting)
         self._active = alive
         if ended:
             self.agents = []
@@ -232,6 +268,29 @@ class ScenarioParallelEnv(ParallelEnv):
         return None
 
     # ------------------------------------------------------------------ helpers
+    def _infos(self, state: TensorDict, view: TensorDict, agents: list[str]) -> dict[str, dict]:
+        """Each agent's ``infos``: ``{}``, or ``{"local_state": flat vector}`` with ``local_state``."""
+        if not self.local_state:
+            return {a: {} for a in agents}
+        sc = self.scenario
+        local = sc.local_state(state, {g: view[g, "observation"] for g in sc.group_names})
+        flat = {
+            g: torch.cat(
+                [
+                    local[g].get(tuple(k.split("/")))[0].reshape(sc.group_size, -1).float()
+                    for k in self._local_layout
+                ],
+                -1,
+            )
+            .cpu()
+            .numpy()
+            for g in sc.group_names
+        }
+        return {
+            a: {"local_state": flat[self._agent_index[a][0]][self._agent_index[a][1]]}
+            for a in agents
+        }
+
     def _alive_agents(self, view: TensorDict) -> list[str]:
         """Agents in play in ``view`` (an ``observation_from_state`` output, batch ``[1]``)."""
         groups = self.scenario.group_names
@@ -265,6 +324,16 @@ class ScenarioParallelEnv(ParallelEnv):
                         }
                     )
         return out
+
+
+def _layout(leaves: dict[str, LeafSpec]) -> dict[str, slice]:
+    """``name -> slice`` of each leaf in a flat vector of ``leaves`` (C-order, in spec order)."""
+    out, start = {}, 0
+    for name, leaf in leaves.items():
+        size = int(np.prod(leaf.shape)) if leaf.shape else 1
+        out[name] = slice(start, start + size)
+        start += size
+    return out
 
 
 def _copied(obs: Any) -> Any:

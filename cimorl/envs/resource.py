@@ -45,7 +45,10 @@ class ResourceAssignmentScenario(Scenario):
 
     State (batch ``*B``): ``pos``/``vel`` [N, dim], ``supply`` [N, r] int64, ``demand`` [K, r]
     int64, ``consumer_pos`` [K, dim], ``delivered`` [N, K] bool (deliveries of the last step),
-    ``step_count`` [] int64.
+    ``step_count`` [] int64; optionally ``present`` [N] bool (a partial world of
+    :meth:`state_from_observation`: absent agents are nobody's teammate or neighbour, never
+    collide, deliver nothing, get a zero reward and are out of the agent mask; without it every
+    agent is present).
 
     Observation of agent i (batch ``[*B, N]``), the Appendix's z_i plus the agent's own position:
     ``velocity`` [dim], ``position`` [dim], ``consumers/rel_pos`` [K, dim] = p_i - ds_k,
@@ -86,6 +89,9 @@ class ResourceAssignmentScenario(Scenario):
         n, k = config.n_agents, config.n_consumers
         # teammate slots: agent i's slot s holds j = others[i, s], the agents j != i in order
         others = torch.tensor([[j for j in range(n) if j != i] for i in range(n)])
+        self._others = others.reshape(n, n - 1)  # [N, N-1]
+        # the teammate distance of an absent agent: beyond every radius, finite (no 0 * inf)
+        self._far = 1.0 + max(config.sensing_radius, config.comm_range, 3 * config.collision_radius)
         self._teammates = PairDifference(
             torch.arange(n).repeat_interleave(n - 1), others.flatten(), n, config.dim
         )
@@ -159,6 +165,106 @@ class ResourceAssignmentScenario(Scenario):
             "teammates/rel_pos": LeafSpec((n - 1, d), low=-2.0, high=2.0),
             "teammates/mask": LeafSpec((n - 1,), torch.bool),
         }
+
+    @property
+    def local_state_leaves(self) -> dict[str, LeafSpec]:
+        """What agent i knows (``docs/experts.md``, "Decentralised experts"): its own position,
+        velocity, supply and the step; every consumer's position (fixed points, already in the
+        observation) and the demand of those within ``sensing_radius`` (``consumers/mask``, zero
+        elsewhere); the absolute positions and velocities of the teammates within
+        ``sensing_radius`` (``teammates/mask``, the observation's; zero elsewhere)."""
+        c = self.config
+        n, k, r, d = c.n_agents, c.n_consumers, c.n_resources, c.dim
+        return {
+            "position": LeafSpec((d,), low=-1.0, high=1.0),
+            "velocity": LeafSpec((d,)),
+            "supply": LeafSpec((r,), torch.int64, low=0),
+            "step_count": LeafSpec((), torch.int64, low=0),
+            "consumers/position": LeafSpec((k, d), low=-1.0, high=1.0),
+            "consumers/demand": LeafSpec((k, r), torch.int64, low=0),
+            "consumers/mask": LeafSpec((k,), torch.bool),
+            "teammates/position": LeafSpec((n - 1, d), low=-1.0, high=1.0),
+            "teammates/velocity": LeafSpec((n - 1, d)),
+            "teammates/mask": LeafSpec((n - 1,), torch.bool),
+        }
+
+    def local_state(
+        self, state: TensorDictBase, observation: Mapping[str, TensorDictBase] | None = None
+    ) -> dict[str, TensorDict]:
+        """``{"agents": [*B, N]}`` of :attr:`local_state_leaves` (gathers, no loop over agents)."""
+        c = self.config
+        n, k = c.n_agents, c.n_consumers
+        obs = (observation or self.observe(state))["agents"]
+        pos, vel, batch = state["pos"], state["vel"], state.batch_size
+        others = self._others.to(pos.device)
+        mates = obs["teammates", "mask"]  # [*B, N, N-1]
+        seen = mates.unsqueeze(-1).to(pos.dtype)
+        sensed = obs["consumers", "rel_pos"].norm(dim=-1) < c.sensing_radius  # [*B, N, K]
+        demand = state["demand"].unsqueeze(-3) * sensed.unsqueeze(-1)  # [*B, N, K, r]
+        consumer_pos = state["consumer_pos"].unsqueeze(-3).expand(*batch, n, k, c.dim)
+        return {
+            "agents": TensorDict(
+                {
+                    "position": pos,
+                    "velocity": vel,
+                    "supply": state["supply"],
+                    "step_count": state["step_count"].unsqueeze(-1).expand(*batch, n).clone(),
+                    "consumers": {
+                        "position": consumer_pos.clone(),
+                        "demand": demand,
+                        "mask": sensed,
+                    },
+                    "teammates": {
+                        "position": pos[..., others, :] * seen,
+                        "velocity": vel[..., others, :] * seen,
+                        "mask": mates,
+                    },
+                },
+                batch_size=(*batch, n),
+                device=state.device,
+            )
+        }
+
+    def state_from_observation(self, local_state: Mapping[str, TensorDictBase]) -> TensorDict:
+        """Agent i's partial world ``[*B, N]`` (world i: agent i): itself at slot i with its
+        supply, its sensed teammates at their slots with **no supply** (what they carry is
+        unknown; their own plans are not simulated), the others absent (``present`` False,
+        parked at the origin, at rest); every consumer at its position with the demand agent i
+        senses (zero for the unsensed: it expects nothing from them); no delivery last step."""
+        batch = self.check_local_state(local_state, f"{type(self).__name__}.state_from_observation")
+        ls = local_state["agents"]
+        c = self.config
+        n, r, d = c.n_agents, c.n_resources, c.dim
+        own = ls["position"]
+        dev, dtype = own.device, own.dtype
+        rows = torch.arange(n, device=dev)
+        diag = (rows, rows)
+        slots = (rows.unsqueeze(-1), self._others.to(dev))  # world i, slot of teammate s
+        world = (*batch, n, n)
+
+        def scatter(mine: torch.Tensor, theirs: torch.Tensor | None, tail, dt) -> torch.Tensor:
+            out = torch.zeros(*world, *tail, dtype=dt, device=dev)
+            if theirs is not None:
+                out[(..., *slots) + (slice(None),) * len(tail)] = theirs
+            out[(..., *diag) + (slice(None),) * len(tail)] = mine
+            return out
+
+        mask = ls["teammates", "mask"]
+        present = scatter(torch.ones_like(own[..., 0], dtype=torch.bool), mask, (), torch.bool)
+        return TensorDict(
+            {
+                "pos": scatter(own, ls["teammates", "position"], (d,), dtype),
+                "vel": scatter(ls["velocity"], ls["teammates", "velocity"], (d,), dtype),
+                "supply": scatter(ls["supply"], None, (r,), torch.int64),
+                "demand": ls["consumers", "demand"],
+                "consumer_pos": ls["consumers", "position"],
+                "delivered": torch.zeros(*world, c.n_consumers, dtype=torch.bool, device=dev),
+                "step_count": ls["step_count"],
+                "present": present,
+            },
+            batch_size=(*batch, n),
+            device=ls.device,
+        )
 
     def reward_bounds(self) -> tuple[list[float], list[float]]:
         c = self.config
@@ -242,13 +348,20 @@ class ResourceAssignmentScenario(Scenario):
 
     def adjacency(self, state: TensorDictBase) -> dict[str, torch.Tensor]:
         _, dist = self._teammates(state["pos"])
-        return {"agents": self._adjacency_from(dist.unflatten(-1, (self.group_size, -1)))}
+        dist = self._absent_far(state, dist.unflatten(-1, (self.group_size, -1)))
+        return {"agents": self._adjacency_from(dist)}
 
     def observe(self, state: TensorDictBase) -> dict[str, TensorDict]:
         return self.outputs(state, state)[0]
 
     def reward(self, prev: TensorDictBase, state: TensorDictBase) -> dict[str, torch.Tensor]:
         return self.outputs(prev, state)[2]
+
+    def agent_mask(self, state: TensorDictBase) -> dict[str, torch.Tensor] | None:
+        """``present`` in a partial world (absent agents weigh nothing in a plan's score), else
+        ``None``: every agent is always in play."""
+        present = state.get("present", None)
+        return None if present is None else {"agents": present}
 
     def terminated(self, state: TensorDictBase) -> torch.Tensor:
         if not self.config.terminate_on_completion:
@@ -288,6 +401,9 @@ class ResourceAssignmentScenario(Scenario):
         rel, dist = self._consumer_geometry(pos, ds)  # [*B, N, K, d], [*B, N, K]
         # an agent delivers to the nearest consumer within R_k that still demands what it carries
         match = self._matches(supply, demand)
+        present = state.get("present", None)
+        if present is not None:  # an absent agent delivers nothing
+            match = match & present.unsqueeze(-1)
         new_supply, new_demand, delivered = _deliver(
             supply, demand, dist, match & (dist < c.consumer_radius)
         )
@@ -304,6 +420,8 @@ class ResourceAssignmentScenario(Scenario):
             batch_size=state.batch_size,
             device=state.device,
         )
+        if present is not None:
+            new["present"] = present
         return new, match, rel, dist
 
     def _outputs(self, prev, state, match, cons_rel, cons_dist):
@@ -312,7 +430,7 @@ class ResourceAssignmentScenario(Scenario):
         n, k = c.n_agents, c.n_consumers
         pos, batch = state["pos"], state.batch_size
         mate_rel, mate_dist = self._teammates(pos)  # [*B, N(N-1), d], [*B, N(N-1)]
-        mate_dist = mate_dist.unflatten(-1, (n, n - 1))
+        mate_dist = self._absent_far(state, mate_dist.unflatten(-1, (n, n - 1)))
         adj = self._adjacency_from(mate_dist)
         # observation
         mask = mate_dist < c.sensing_radius  # [*B, N, N-1]
@@ -348,6 +466,9 @@ class ResourceAssignmentScenario(Scenario):
         # connectivity, from an empty adjacency row
         connectivity = (~adj.any(-1)) * -c.rw_connectivity
         reward = torch.cat([deliver, collision.unsqueeze(-1), connectivity.unsqueeze(-1)], -1)
+        present = state.get("present", None)
+        if present is not None:  # an absent agent earns nothing
+            reward = torch.where(present.unsqueeze(-1), reward, torch.zeros_like(reward))
         return {"agents": obs}, {"agents": adj}, {"agents": reward}
 
     # ------------------------------------------------------------------ parts
@@ -360,6 +481,15 @@ class ResourceAssignmentScenario(Scenario):
         return rel.unflatten(-2, (c.n_agents, c.n_consumers)), dist.unflatten(
             -1, (c.n_agents, c.n_consumers)
         )
+
+    def _absent_far(self, state: TensorDictBase, mate_dist: torch.Tensor) -> torch.Tensor:
+        """Teammate-slot distances ``[*B, N, N-1]`` with pairs involving an absent agent moved
+        beyond every radius (unsensed, unheard, no collision); unchanged without ``present``."""
+        present = state.get("present", None)
+        if present is None:
+            return mate_dist
+        both = present.unsqueeze(-1) & present[..., self._others.to(present.device)]
+        return torch.where(both, mate_dist, torch.full_like(mate_dist, self._far))
 
     def _adjacency_from(self, mate_dist: torch.Tensor) -> torch.Tensor:
         """Adjacency [*B, N, N] (no self-loops) from the teammate-slot distances [*B, N, N-1]."""
@@ -439,6 +569,7 @@ class ResourceAssignmentEnv(ScenarioEnv):
         seed: int | None = None,
         validate_actions: bool = True,
         config: ResourceAssignmentConfig | None = None,
+        local_state: bool = False,
         **options,
     ) -> None:
         super().__init__(
@@ -447,6 +578,7 @@ class ResourceAssignmentEnv(ScenarioEnv):
             device,
             seed,
             validate_actions,
+            local_state,
         )
 
 
@@ -466,8 +598,13 @@ class ResourceAssignmentParallelEnv(ScenarioParallelEnv):
         device: str = "cpu",
         config: ResourceAssignmentConfig | None = None,
         keep_inactive: bool = False,
+        local_state: bool = False,
         **options,
     ) -> None:
         super().__init__(
-            _scenario(config, options, type(self).__name__), flatten, device, keep_inactive
+            _scenario(config, options, type(self).__name__),
+            flatten,
+            device,
+            keep_inactive,
+            local_state,
         )

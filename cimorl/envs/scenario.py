@@ -283,6 +283,74 @@ class Scenario(abc.ABC):
         out["done"] = terminated | truncated
         return TensorDict(out, batch_size=batch, device=state.device)
 
+    @property
+    def local_state_leaves(self) -> dict[str, LeafSpec]:
+        """Leaves of one agent's ``(group, "local_state")`` (shapes after ``[*B, n]``); ``{}``: none.
+
+        What a vehicle knows of the world besides its observation features (its own state, what
+        it senses, with masks), from which :meth:`state_from_observation` builds the partial
+        world it plans in. Never an input of a policy or critic.
+        """
+        return {}
+
+    def local_state(
+        self, state: TensorDictBase, observation: Mapping[str, TensorDictBase] | None = None
+    ) -> dict[str, TensorDict] | None:
+        """Each group's local states, a TensorDict ``[*B, n]`` of :attr:`local_state_leaves`.
+
+        ``observation`` is :meth:`observe` of ``state`` when the caller has it (its sensing masks
+        are reused). ``None`` (the default): the scenario has no local state.
+        """
+        return None
+
+    def state_from_observation(self, local_state: Mapping[str, TensorDictBase]) -> TensorDict:
+        """For every agent, the partial state it plans in, batch ``[*B, G n]`` (world ``g n + i``:
+        agent i of group g), from each group's ``local_state`` ``[*B, n]``.
+
+        Unsensed agents are absent (a scenario-specific presence rule that the reward, adjacency
+        and termination code honours); the worlds are accepted by :meth:`transition`,
+        :meth:`step` and :meth:`observe` unchanged.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no local state: a decentralised planner needs a scenario "
+            "with local_state_leaves and state_from_observation"
+        )
+
+    def check_local_state(
+        self, local_state: Mapping[str, TensorDictBase], where: str
+    ) -> torch.Size:
+        """Raise a ``ValueError`` naming the group, leaf and shape unless every group's local state
+        is a TensorDict ``[*B, n]`` of :attr:`local_state_leaves` (one ``*B`` for all); returns ``*B``."""
+        if not self.local_state_leaves:
+            raise ValueError(f"{where}: {type(self).__name__} has no local state")
+        n, batch = self.group_size, None
+        for g in self.group_names:
+            td = local_state.get(g, None) if g in local_state.keys() else None
+            if td is None:
+                raise ValueError(
+                    f"{where}: missing ({g!r}, 'local_state'); groups: {list(self.group_names)}"
+                )
+            if not isinstance(td, TensorDictBase):
+                raise ValueError(
+                    f"{where}: ({g!r}, 'local_state') must be a TensorDict, got {type(td).__name__}"
+                )
+            shape = tuple(td.batch_size)
+            if not shape or shape[-1] != n:
+                raise ValueError(
+                    f"{where}: ({g!r}, 'local_state') has batch shape {shape}, expected "
+                    f"(*B, {n}) (batch..., agents)"
+                )
+            if batch is None:
+                batch = shape[:-1]
+            elif shape[:-1] != batch:
+                raise ValueError(
+                    f"{where}: ({g!r}, 'local_state') has batch shape {shape}, the other groups "
+                    f"{(*batch, n)}"
+                )
+            flat = td.flatten_keys("/")  # leaf names are '/'-joined
+            check_state(flat, self.local_state_leaves, f"{where}: ({g!r}, 'local_state')")
+        return torch.Size(batch)
+
     def truncated(self, state: TensorDictBase) -> torch.Tensor:
         """``[*B]`` bool: the episode reached ``max_steps``."""
         return state.get("step_count") >= self.max_steps

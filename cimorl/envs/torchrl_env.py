@@ -90,12 +90,13 @@ def _nested_spec(leaves: dict[str, LeafSpec], prefix: tuple[int, ...], device) -
 
 
 def scenario_specs(
-    scenario: Scenario, batch: tuple[int, ...], device
+    scenario: Scenario, batch: tuple[int, ...], device, local_state: bool = False
 ) -> tuple[Composite, Composite, Composite, Composite]:
     """The observation, action, reward and done specs of ``scenario``'s faces with batch ``batch``.
 
     Shared by every TorchRL face of a scenario (batched simulation ``[num_envs]``, a MAVLink swarm
-    ``[]``), so that a policy trained on one runs on the other.
+    ``[]``), so that a policy trained on one runs on the other. With ``local_state`` (and a
+    scenario that has one) each group's observation spec holds ``(g, "local_state", ...)``.
     """
     sc, b, dev = scenario, tuple(batch), device
     n, k, d = sc.group_size, sc.num_objectives, sc.dim
@@ -116,6 +117,8 @@ def scenario_specs(
         )
         if has_mask:
             group_obs["mask"] = Binary(n=n, shape=(*b, n), dtype=torch.bool, device=dev)
+        if local_state and sc.local_state_leaves:
+            group_obs["local_state"] = _nested_spec(sc.local_state_leaves, (*b, n), dev)
         obs[g] = group_obs
         act[g] = Composite(
             action=Bounded(-1.0, 1.0, shape=(*b, n, d), dtype=torch.float32, device=dev),
@@ -147,8 +150,11 @@ class ScenarioEnv(EnvBase):
     ``ValueError``: actions are never cast), ``(g, "reward")`` ``[num_envs, n, K]``; ``"state"``
     the privileged simulator state (for experts only); ``"done"``/``"terminated"``/``"truncated"``
     ``[num_envs, 1]``. Scenarios where agents can drop out also write ``(g, "mask")``
-    ``[num_envs, n]``. Every output but the rewards is
-    :meth:`~cimorl.envs.scenario.Scenario.observation_from_state` of the new state.
+    ``[num_envs, n]``. Every output but the rewards and the local states is
+    :meth:`~cimorl.envs.scenario.Scenario.observation_from_state` of the new state. With
+    ``local_state`` (scenarios that have one) every group also gets ``(g, "local_state", ...)``
+    ``[num_envs, n, ...]``, :meth:`~cimorl.envs.scenario.Scenario.local_state`: what each vehicle
+    knows of the world, for decentralised experts only (never a policy's input).
 
     ``reset`` accepts a TensorDict holding a ``"state"`` and continues from it exactly (planners
     branch this way) after :meth:`~cimorl.envs.scenario.Scenario.validate_state` (keys, shapes,
@@ -165,6 +171,9 @@ class ScenarioEnv(EnvBase):
             ``[0, 2**64 - 1]``; another value raises a ``ValueError`` naming ``seed``.
         validate_actions: check action shapes, dtypes and NaN at every step (one host sync on
             GPU); with ``False`` nothing is checked.
+        local_state: write ``(g, "local_state")`` (ignored by a scenario without one). Off by
+            default: it costs 17-39 % of a step (``docs/benchmarks.md``, "Decentralised
+            experts"); a decentralised expert's env turns it on.
     """
 
     def __init__(
@@ -174,6 +183,7 @@ class ScenarioEnv(EnvBase):
         device: torch.device | str | None = "cpu",
         seed: int | None = None,
         validate_actions: bool = True,
+        local_state: bool = False,
     ) -> None:
         owner = type(self).__name__
         num_envs = check_env_count(num_envs, owner)
@@ -182,6 +192,7 @@ class ScenarioEnv(EnvBase):
         self.scenario = scenario
         self.num_envs = num_envs
         self.validate_actions = validate_actions
+        self.local_state = bool(local_state) and bool(scenario.local_state_leaves)
         self._generator = torch.Generator(device=self.device)
         self._generator.manual_seed(_fresh_seed() if seed is None else seed)
         self._state: TensorDict | None = None
@@ -189,7 +200,7 @@ class ScenarioEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
-        specs = scenario_specs(self.scenario, (self.num_envs,), self.device)
+        specs = scenario_specs(self.scenario, (self.num_envs,), self.device, self.local_state)
         self.observation_spec, self.action_spec, self.reward_spec, self.done_spec = specs
 
     @property
@@ -235,7 +246,10 @@ class ScenarioEnv(EnvBase):
                 lambda old, new: torch.where(_bcast(keep, old), old, new), fresh
             )
         self._state = fresh
-        return self._on_device(sc.observation_from_state(fresh))
+        out = sc.observation_from_state(fresh)
+        if self.local_state:
+            self._write_local_state(out, fresh, {g: out[g, "observation"] for g in sc.group_names})
+        return self._on_device(out)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         sc = self.scenario
@@ -250,7 +264,14 @@ class ScenarioEnv(EnvBase):
         out = sc.observation_from_state(state, computed=(obs, adj))
         for g in sc.group_names:
             out.set((g, "reward"), rew[g])
+        if self.local_state:
+            self._write_local_state(out, state, obs)
         return self._on_device(out)
+
+    def _write_local_state(self, out: TensorDict, state: TensorDictBase, obs) -> None:
+        """``(g, "local_state")`` of ``state`` into ``out``, reusing the observation's masks."""
+        for g, local in self.scenario.local_state(state, obs).items():
+            out.set((g, "local_state"), local)
 
     def _on_device(self, out: TensorDict) -> TensorDict:
         """``out`` on the env's device (a scenario may build device-less TensorDicts)."""
