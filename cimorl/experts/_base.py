@@ -72,6 +72,8 @@ class Planner:
             raise ValueError(f"{self.name}: risk must be >= 0, got {risk}")
         self.scenario, self.policies, self.archive = scenario, dict(policies), archive
         self.groups, self.gamma, self.risk = groups, float(gamma), float(risk)
+        #: what an acting module reads for it: the privileged state (a centralised planner)
+        self.in_keys: list = ["state"]
 
     @property
     def adversarial(self) -> bool:
