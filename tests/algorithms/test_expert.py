@@ -76,7 +76,8 @@ def test_the_expert_cannot_be_switched_off_or_misconfigured(name):
 
 
 def test_privileged_state_never_reaches_the_policy():
-    """The expert reads "state"; the policy must not: poisoning it leaves the actions unchanged."""
+    """The experts read "state" and ``(g, "local_state")``; the policy must not: poisoning both
+    (the local state is absent from the clean batch) leaves the actions and values unchanged."""
     _, env, algo = build("algo=cimorl_mppi", "algo.expert.samples=4", "algo.expert.horizon=1")
     batch = collect(env, algo)
     with torch.no_grad():
@@ -84,9 +85,15 @@ def test_privileged_state_never_reaches_the_policy():
     m = algo.modules["agents"]
     clean = batch.clone()
     poisoned = batch.clone()
-    poisoned["state"] = poisoned["state"].apply(
-        lambda x: torch.full_like(x, float("nan")) if x.is_floating_point() else x + 7
-    )
+
+    def poison(td):
+        return td.apply(
+            lambda x: torch.full_like(x, float("nan")) if x.is_floating_point() else x + 7
+        )
+
+    local = scenario_of(env).local_state(batch["state"])["agents"]
+    poisoned["agents", "local_state"] = poison(local)
+    poisoned["state"] = poison(poisoned["state"])
     with torch.no_grad():
         for td in (clean, poisoned):
             m.acting(td)
