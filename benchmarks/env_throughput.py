@@ -5,6 +5,9 @@ Prints one row per (scenario, num_envs): the core's pure functions alone, the To
 face (``step_and_maybe_reset``, as a collector calls it), and the PettingZoo face wrapped by
 ``MOPettingZooWrapper`` (one env: PettingZoo is unbatched), then the ratios TorchRL / PettingZoo
 and TorchRL / core measured in the same process. Peak resident memory is read from /proc.
+``--local-state`` builds the TorchRL face with ``local_state=True`` (every step also writes each
+agent's ``(group, "local_state")``) and adds the column ``local/plain``: its step time against the
+default face's, the best of 5 alternating rounds in the same process.
 """
 
 from __future__ import annotations
@@ -37,9 +40,35 @@ def _agents(env) -> int:
     return sum(env.full_action_spec[g, "action"].shape[-2] for g in env.full_action_spec.keys())
 
 
-def torchrl_face(env_cls, num_envs: int, steps: int) -> tuple[float, float]:
+def step_time(env, steps: int) -> float:
+    """Seconds per ``step_and_maybe_reset`` of ``env`` with fixed random actions."""
+    td = env.reset()
+    actions = env.full_action_spec.rand()
+    td.update(actions)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, td = env.step_and_maybe_reset(td)
+        td.update(actions)
+    return (time.perf_counter() - start) / steps
+
+
+def local_state_cost(env_cls, num_envs: int, steps: int) -> float:
+    """Step time with ``local_state=True`` over the default's (best of 5 alternating rounds)."""
+    envs = [env_cls(num_envs=num_envs, seed=0, local_state=flag) for flag in (False, True)]
+    best = [float("inf"), float("inf")]
+    for env in envs:
+        step_time(env, 10)
+    for _ in range(5):
+        for i, env in enumerate(envs):
+            best[i] = min(best[i], step_time(env, steps))
+    return best[1] / best[0]
+
+
+def torchrl_face(
+    env_cls, num_envs: int, steps: int, local_state: bool = False
+) -> tuple[float, float]:
     """Agent-steps/s of ``env.step_and_maybe_reset`` with fixed random actions; and core-only."""
-    env = env_cls(num_envs=num_envs, seed=0)
+    env = env_cls(num_envs=num_envs, seed=0, local_state=local_state)
     td = env.reset()
     actions = env.full_action_spec.rand()
     td.update(actions)
@@ -80,6 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    parser.add_argument("--local-state", action="store_true", help="write (group, 'local_state')")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(
@@ -88,18 +118,23 @@ def main(argv: list[str] | None = None) -> None:
     )
     header = f"{'scenario':<14}{'num_envs':>9}{'core M/s':>10}{'TorchRL M/s':>13}"
     header += f"{'PZ k/s':>9}{'TorchRL/PZ':>12}{'TorchRL/core':>14}{'peak MB':>9}"
+    header += f"{'local/plain':>13}" if args.local_state else ""
     print(header)
     for name in args.scenarios:
         env_cls, pz_cls = SCENARIOS[name]
         pz = pettingzoo_face(pz_cls, max(20, args.steps // 4))
         for n in args.sizes:
             base = _rss_mb()
-            face, core = torchrl_face(env_cls, n, args.steps if n <= 1024 else args.steps // 2)
+            steps = args.steps if n <= 1024 else args.steps // 2
+            face, core = torchrl_face(env_cls, n, steps, args.local_state)
             peak = _rss_mb("VmHWM") - base
-            print(
+            row = (
                 f"{name:<14}{n:>9}{core / 1e6:>10.3f}{face / 1e6:>13.3f}{pz / 1e3:>9.2f}"
                 f"{face / pz:>12.1f}{face / core:>14.2f}{peak:>9.0f}"
             )
+            if args.local_state:
+                row += f"{local_state_cost(env_cls, n, max(20, steps // 2)):>13.2f}"
+            print(row)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,11 @@ Prints, with the default CIMORL networks ([32, 32] tanh, F = 32, the resource en
 * the reference measured in the same run: the same MPPI expert called once per sample in a
   Python loop (``T`` calls of one sample each, the naive form), at ``--loop-samples`` samples;
   for MONTS, one env's tree searched alone against the same tree batched over ``--frames``
-  envs (time per env).
+  envs (time per env);
+* the decentralised experts (:class:`~cimorl.experts.DecentralisedPlanner`) at the deployment
+  budgets, for each ``--encoders`` kind (``model.encoder``: ``lean``, ``deepsets``): per agent
+  (one vehicle plans its own partial world: the wrapped planner on one world) and per team (all
+  N worlds in one batched call, as a simulation or a ground station runs it).
 
 Run ``python benchmarks/experts_latency.py [--threads 1] [--quick]``; timings are the best of
 ``--repeats`` calls.
@@ -24,7 +28,7 @@ import time
 import torch
 
 from cimorl.envs import ResourceAssignmentEnv
-from cimorl.experts import MOMPPI, MONTS, ExpertPolicy
+from cimorl.experts import MOMPPI, MONTS, DecentralisedPlanner, ExpertPolicy
 from cimorl.modules import make_resource_modules
 from cimorl.objectives import ParetoArchive
 
@@ -64,6 +68,30 @@ def make_tree(env, modules, archive, simulations: int, horizon: int) -> MONTS:
     )
 
 
+def decentralised(env, archive, kind: str, mppi: list[int], tree: list[int], repeats: int):
+    """Per-agent and per-team ms of the decentralised MOMPPI and MONTS with encoder ``kind``."""
+    torch.manual_seed(0)
+    modules = make_resource_modules(env, encoder_kind=kind)
+    sc = env.scenario
+    n, k = sc.group_size, sc.num_objectives
+    local = sc.local_state(env.reset()["state"])  # {agents: [1, N]}
+    w = {"agents": torch.full((1, n, k), 1.0 / k)}
+    one_world = sc.state_from_observation(local)[:, :1]  # agent 0's world, [1, 1]
+    one_w = {"agents": w["agents"].unsqueeze(1)}  # [1, 1, N, K]
+    planners = {
+        "mppi": make_expert(env, modules, archive, *mppi),
+        "monts": make_tree(env, modules, archive, *tree),
+    }
+    out = {}
+    for name, planner in planners.items():
+        expert = DecentralisedPlanner(planner)
+        out[f"dec_{name}_{kind}_agent_ms"] = 1e3 * best_time(
+            lambda p=planner: p(one_world, one_w), repeats
+        )
+        out[f"dec_{name}_{kind}_team_ms"] = 1e3 * best_time(lambda e=expert: e(local, w), repeats)
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -74,6 +102,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--paper", type=int, nargs=2, default=[2000, 25], metavar=("T", "D"))
     parser.add_argument("--tree-deploy", type=int, nargs=2, default=[50, 10], metavar=("T", "D"))
     parser.add_argument("--loop-samples", type=int, default=64)
+    parser.add_argument(
+        "--encoders", nargs="+", default=["lean", "deepsets"], help="decentralised: model.encoder"
+    )
     parser.add_argument("--quick", action="store_true", help="tiny sizes (a smoke run)")
     args = parser.parse_args(argv)
     if args.quick:
@@ -126,6 +157,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         1e3 * best_time(lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats)
     ) / out["tree_train_ms_per_frame"]
 
+    for kind in args.encoders:
+        out.update(decentralised(env, archive, kind, args.deploy, args.tree_deploy, args.repeats))
+
     print(f"MOMPPI on resource, {n} agents, {args.threads} thread(s):")
     print(
         f"  deployment, centralised team call {args.deploy[0]} x {args.deploy[1]}: "
@@ -151,6 +185,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"{out['tree_train_ms_per_frame']:.3f} ms per frame; one env alone: "
         f"{out['tree_single_over_batched']:.0f}x the batched time per env"
     )
+    budgets = {"mppi": args.deploy, "monts": args.tree_deploy}
+    for kind in args.encoders:
+        for name, (t, d) in budgets.items():
+            agent, team = out[f"dec_{name}_{kind}_agent_ms"], out[f"dec_{name}_{kind}_team_ms"]
+            print(
+                f"decentralised {name} {t} x {d}, model.encoder={kind}: per agent {agent:.1f} ms "
+                f"({agent / BUDGET_MS:.2f}x the budget), per team of {n} in one call "
+                f"{team:.1f} ms ({team / n:.1f} ms per agent)"
+            )
     return out
 
 
