@@ -82,9 +82,11 @@ def decentralised(env, archive, kind: str, mppi: list[int], tree: list[int], rep
         "mppi": make_expert(env, modules, archive, *mppi),
         "monts": make_tree(env, modules, archive, *tree),
     }
+    state = env.reset()["state"]  # [1], the centralised baseline's input
     out = {}
     for name, planner in planners.items():
         expert = DecentralisedPlanner(planner)
+        out[f"cen_{name}_{kind}_ms"] = 1e3 * best_time(lambda p=planner: p(state, w), repeats)
         out[f"dec_{name}_{kind}_agent_ms"] = 1e3 * best_time(
             lambda p=planner: p(one_world, one_w), repeats
         )
@@ -106,6 +108,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "--encoders", nargs="+", default=["lean", "deepsets"], help="decentralised: model.encoder"
     )
     parser.add_argument("--quick", action="store_true", help="tiny sizes (a smoke run)")
+    parser.add_argument(
+        "--decentralised-only",
+        action="store_true",
+        help="only the decentralised calls and their centralised baseline",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.deploy, args.train, args.paper = 4, [8, 2], [4, 2], [8, 2]
@@ -124,75 +131,80 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     wf = {"agents": torch.full((args.frames, n, k), 1.0 / k)}
     out: dict[str, float] = {}
 
-    t, d = args.deploy
-    out["deploy_ms"] = 1e3 * best_time(
-        lambda: make_expert(env, modules, archive, t, d)(one, w1), args.repeats
-    )
-    t, d = args.train
-    out["train_preset_ms_per_frame"] = (
-        1e3
-        * best_time(lambda: make_expert(env, modules, archive, t, d)(frames, wf), args.repeats)
-        / args.frames
-    )
-    t, d = args.paper
-    out["paper_budget_ms_per_frame"] = 1e3 * best_time(
-        lambda: make_expert(env, modules, archive, t, d)(one, w1), max(1, args.repeats - 1)
-    )
-    # the reference: one sample per call, in a Python loop (same D as the deployment budget)
-    t, d = loop_t, loop_d = args.loop_samples, args.deploy[1]
-    single = make_expert(env, modules, archive, 1, d)
-    loop = best_time(lambda: [single(one, w1) for _ in range(t)], args.repeats)
-    batched = best_time(lambda: make_expert(env, modules, archive, t, d)(one, w1), args.repeats)
-    out["loop_over_batched"] = loop / batched
-    t, d = args.tree_deploy
-    out["tree_deploy_ms"] = 1e3 * best_time(
-        lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats
-    )
-    t, d = args.train
-    tree_batch = 1e3 * best_time(
-        lambda: make_tree(env, modules, archive, t, d)(frames, wf), args.repeats
-    )
-    out["tree_train_ms_per_frame"] = tree_batch / args.frames
-    out["tree_single_over_batched"] = (
-        1e3 * best_time(lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats)
-    ) / out["tree_train_ms_per_frame"]
+    if not args.decentralised_only:
+        t, d = args.deploy
+        out["deploy_ms"] = 1e3 * best_time(
+            lambda: make_expert(env, modules, archive, t, d)(one, w1), args.repeats
+        )
+        t, d = args.train
+        out["train_preset_ms_per_frame"] = (
+            1e3
+            * best_time(lambda: make_expert(env, modules, archive, t, d)(frames, wf), args.repeats)
+            / args.frames
+        )
+        t, d = args.paper
+        out["paper_budget_ms_per_frame"] = 1e3 * best_time(
+            lambda: make_expert(env, modules, archive, t, d)(one, w1), max(1, args.repeats - 1)
+        )
+        # the reference: one sample per call, in a Python loop (same D as the deployment budget)
+        t, d = loop_t, loop_d = args.loop_samples, args.deploy[1]
+        single = make_expert(env, modules, archive, 1, d)
+        loop = best_time(lambda: [single(one, w1) for _ in range(t)], args.repeats)
+        batched = best_time(lambda: make_expert(env, modules, archive, t, d)(one, w1), args.repeats)
+        out["loop_over_batched"] = loop / batched
+        t, d = args.tree_deploy
+        out["tree_deploy_ms"] = 1e3 * best_time(
+            lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats
+        )
+        t, d = args.train
+        tree_batch = 1e3 * best_time(
+            lambda: make_tree(env, modules, archive, t, d)(frames, wf), args.repeats
+        )
+        out["tree_train_ms_per_frame"] = tree_batch / args.frames
+        out["tree_single_over_batched"] = (
+            1e3 * best_time(lambda: make_tree(env, modules, archive, t, d)(one, w1), args.repeats)
+        ) / out["tree_train_ms_per_frame"]
 
     for kind in args.encoders:
         out.update(decentralised(env, archive, kind, args.deploy, args.tree_deploy, args.repeats))
 
-    print(f"MOMPPI on resource, {n} agents, {args.threads} thread(s):")
-    print(
-        f"  deployment, centralised team call {args.deploy[0]} x {args.deploy[1]}: "
-        f"{out['deploy_ms']:.1f} ms ({out['deploy_ms'] / BUDGET_MS:.2f}x the {BUDGET_MS:.0f} ms budget)"
-    )
-    print(
-        f"  training preset {args.train[0]} x {args.train[1]} on {args.frames} frames: "
-        f"{out['train_preset_ms_per_frame']:.3f} ms per frame "
-        f"({out['train_preset_ms_per_frame'] * args.frames / 1e3:.2f} s per batch)"
-    )
-    print(
-        f"  paper training budget {args.paper[0]} x {args.paper[1]}: "
-        f"{out['paper_budget_ms_per_frame']:.0f} ms per frame"
-    )
-    print(
-        f"  reference, a Python loop over {loop_t} samples x {loop_d} steps: "
-        f"{out['loop_over_batched']:.1f}x the batched call"
-    )
-    print(
-        f"MONTS: deployment {args.tree_deploy[0]} x {args.tree_deploy[1]}: "
-        f"{out['tree_deploy_ms']:.1f} ms ({out['tree_deploy_ms'] / BUDGET_MS:.2f}x the budget); "
-        f"training preset {args.train[0]} x {args.train[1]}: "
-        f"{out['tree_train_ms_per_frame']:.3f} ms per frame; one env alone: "
-        f"{out['tree_single_over_batched']:.0f}x the batched time per env"
-    )
+    print(f"resource, {n} agents, {args.threads} thread(s):")
+    if not args.decentralised_only:
+        print("MOMPPI:")
+        print(
+            f"  deployment, centralised team call {args.deploy[0]} x {args.deploy[1]}: "
+            f"{out['deploy_ms']:.1f} ms ({out['deploy_ms'] / BUDGET_MS:.2f}x the {BUDGET_MS:.0f} ms budget)"
+        )
+        print(
+            f"  training preset {args.train[0]} x {args.train[1]} on {args.frames} frames: "
+            f"{out['train_preset_ms_per_frame']:.3f} ms per frame "
+            f"({out['train_preset_ms_per_frame'] * args.frames / 1e3:.2f} s per batch)"
+        )
+        print(
+            f"  paper training budget {args.paper[0]} x {args.paper[1]}: "
+            f"{out['paper_budget_ms_per_frame']:.0f} ms per frame"
+        )
+        print(
+            f"  reference, a Python loop over {loop_t} samples x {loop_d} steps: "
+            f"{out['loop_over_batched']:.1f}x the batched call"
+        )
+        print(
+            f"MONTS: deployment {args.tree_deploy[0]} x {args.tree_deploy[1]}: "
+            f"{out['tree_deploy_ms']:.1f} ms ({out['tree_deploy_ms'] / BUDGET_MS:.2f}x the budget); "
+            f"training preset {args.train[0]} x {args.train[1]}: "
+            f"{out['tree_train_ms_per_frame']:.3f} ms per frame; one env alone: "
+            f"{out['tree_single_over_batched']:.0f}x the batched time per env"
+        )
     budgets = {"mppi": args.deploy, "monts": args.tree_deploy}
     for kind in args.encoders:
         for name, (t, d) in budgets.items():
             agent, team = out[f"dec_{name}_{kind}_agent_ms"], out[f"dec_{name}_{kind}_team_ms"]
+            central = out[f"cen_{name}_{kind}_ms"]
             print(
                 f"decentralised {name} {t} x {d}, model.encoder={kind}: per agent {agent:.1f} ms "
                 f"({agent / BUDGET_MS:.2f}x the budget), per team of {n} in one call "
-                f"{team:.1f} ms ({team / n:.1f} ms per agent)"
+                f"{team:.1f} ms ({team / n:.1f} ms per agent); centralised team call "
+                f"{central:.1f} ms"
             )
     return out
 

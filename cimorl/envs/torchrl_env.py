@@ -172,7 +172,7 @@ class ScenarioEnv(EnvBase):
         validate_actions: check action shapes, dtypes and NaN at every step (one host sync on
             GPU); with ``False`` nothing is checked.
         local_state: write ``(g, "local_state")`` (ignored by a scenario without one). Off by
-            default: it costs 17-39 % of a step (``docs/benchmarks.md``, "Decentralised
+            default: it costs 10-90 % of a step (``docs/benchmarks.md``, "Decentralised
             experts"); a decentralised expert's env turns it on.
     """
 
