@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.experts.actor import ExpertActor
+from cimorl.experts.budgeted import BudgetedExpertActor
 from cimorl.experts.momppi import MOMPPI, weighted_gaussian
 from cimorl.experts.monts import MONTS
 from cimorl.experts.scripted import ScriptedExpert
@@ -12,6 +13,7 @@ from cimorl.experts.tree import SearchTree
 __all__ = [
     "MOMPPI",
     "MONTS",
+    "BudgetedExpertActor",
     "ExpertActor",
     "ExpertPolicy",
     "Planner",

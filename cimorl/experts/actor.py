@@ -3,7 +3,9 @@
 The training algorithms use the experts as targets (``expert_loc``/``expert_scale`` in
 ``prepare``); this module puts one in the acting loop instead, e.g. behind a weight predictor in
 ``env.rollout`` or a collector, to see what the expert itself earns or to act with it at
-deployment (centralised: it reads the privileged state).
+deployment. A centralised planner reads the privileged ``"state"``; a planner that reads other
+keys says so in its ``in_keys`` (e.g. ``(group, "local_state")``) and gets the tensordict
+restricted to them.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ class ExpertActor(TensorDictModuleBase):
     action box (``RANDOM``).
 
     Args:
-        expert: a planner (:class:`~cimorl.experts.MOMPPI`, :class:`~cimorl.experts.MONTS`).
+        expert: a planner (:class:`~cimorl.experts.MOMPPI`, :class:`~cimorl.experts.MONTS`);
+            its ``in_keys`` (default ``["state"]``) are the keys it plans from.
 
     Examples:
         >>> import torch
@@ -53,19 +56,29 @@ class ExpertActor(TensorDictModuleBase):
         super().__init__()
         self.expert = expert
         groups = expert.groups
-        self.in_keys = ["state", *[(g, "weights") for g in groups]]
+        self.planner_keys = list(getattr(expert, "in_keys", ["state"]))
+        self.in_keys = [*self.planner_keys, *[(g, "weights") for g in groups]]
         self.out_keys = [
             *[(g, name) for g in groups for name in ("action", "expert_loc", "expert_scale")]
         ]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = tensordict.get("state", None)
-        if state is None:
-            raise ValueError(
-                "ExpertActor: the tensordict has no privileged 'state' (it plans from it; an env "
-                "that hides its state cannot host a centralised expert)"
-            )
+        for key in self.planner_keys:
+            if tensordict.get(key, None) is None:
+                if key == "state":
+                    raise ValueError(
+                        "ExpertActor: the tensordict has no privileged 'state' (it plans from "
+                        "it; an env that hides its state cannot host a centralised expert)"
+                    )
+                raise ValueError(
+                    f"ExpertActor: the tensordict has no {key!r}, which the planner "
+                    f"{type(self.expert).__name__} reads (its in_keys: {self.planner_keys})"
+                )
+        if self.planner_keys == ["state"]:
+            planned_from = tensordict.get("state")
+        else:
+            planned_from = tensordict.select(*self.planner_keys)
         weights = {}
         for g in self.expert.groups:
             w = tensordict.get((g, "weights"), None)
@@ -75,7 +88,7 @@ class ExpertActor(TensorDictModuleBase):
                     "weights) before the expert"
                 )
             weights[g] = w
-        planned = self.expert(state, weights)
+        planned = self.expert(planned_from, weights)
         sample = exploration_type() == ExplorationType.RANDOM
         for g in self.expert.groups:
             loc, scale = planned[g, "expert_loc"], planned[g, "expert_scale"]
