@@ -10,6 +10,7 @@ from omegaconf import OmegaConf
 from cimorl.algorithms import registered
 from cimorl.training.config import (
     DeployConfig,
+    DeployExpertConfig,
     EnvConfig,
     EvalConfig,
     ExperimentConfig,
@@ -38,6 +39,7 @@ def register_configs() -> None:
     cs.store(group=SCHEMA_GROUP, name="eval", node=EvalConfig)
     cs.store(group=SCHEMA_GROUP, name="match", node=MatchConfig)
     cs.store(group=SCHEMA_GROUP, name="deploy", node=DeployConfig)
+    cs.store(group=SCHEMA_GROUP, name="deploy_expert", node=DeployExpertConfig)
     for group, node in (
         ("env", EnvConfig),
         ("model", ModelConfig),
@@ -51,6 +53,10 @@ def register_configs() -> None:
         OmegaConf.register_new_resolver("cimorl_groups", help_groups)
 
 
+#: groups ``cimorl-train --help`` leaves out: Hydra's own, and cimorl-deploy's ``expert``
+_NOT_TRAINING = ("hydra", "expert")
+
+
 def help_groups() -> str:
     """The config groups and their options, as ``--help`` lists them (hidden groups left out)."""
     conf = resources.files("cimorl.conf")
@@ -58,7 +64,7 @@ def help_groups() -> str:
     for group in sorted(
         p.name
         for p in conf.iterdir()
-        if p.is_dir() and not p.name.startswith("_") and p.name != "hydra"  # Hydra's own groups
+        if p.is_dir() and not p.name.startswith("_") and p.name not in _NOT_TRAINING
     ):
         options = sorted(
             f.name.removesuffix(".yaml")

@@ -3,7 +3,9 @@
 Run ``cimorl-deploy checkpoint=run/checkpoint.pt --dry-run`` to fly the shipped vehicle
 simulator (no vehicles needed), or give ``connections=[...]`` / ``base_port=`` for real ones
 (``docs/mavlink.md``); ``cimorl-deploy --dry-run policy=scripted env=resource`` flies the
-scenario's scripted controller, no checkpoint needed. Ctrl-C lands every vehicle before exiting.
+scenario's scripted controller, no checkpoint needed; ``expert=mppi`` / ``expert=monts`` plans
+each step's action where the planner fits the control period. Ctrl-C lands every vehicle before
+exiting.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ def _app(cfg: DictConfig) -> None:
             exchanges=cfg.exchanges,
             arena=plain["arena"],
             mavlink=plain["mavlink"],
+            expert=plain["expert"],
         )
     names = score["objectives"]
     lines = [f"{'objective':<14} {'flight':>10} {'replayed':>10} {'simulated':>10}"]
@@ -78,7 +81,21 @@ def _app(cfg: DictConfig) -> None:
         "\n".join(lines)
         + f"\n{score['steps']} steps, period p50 {score['period_s']['p50'] * 1e3:.1f} ms"
         + f" p99 {score['period_s']['p99'] * 1e3:.1f} ms, failsafes {fails or 'none'}"
+        + _expert_line(score["expert"])
         + f"\noutputs in {out}"
+    )
+
+
+def _expert_line(expert: dict) -> str:
+    """The expert's counts for the final log line ('' when the policy flew alone)."""
+    if expert["kind"] == "none":
+        return ""
+    p50 = expert["latency_p50_s"]
+    latency = "" if p50 is None else f", latency p50 {p50 * 1e3:.1f} ms"
+    return (
+        f"\nexpert {expert['kind']} {expert['samples']} x {expert['horizon']}: acted "
+        f"{expert['calls']} steps, fallback {expert['fallbacks']}, overrun "
+        f"{expert['overruns']}{latency} (expected {(expert['estimate_s'] or 0.0) * 1e3:.1f} ms)"
     )
 
 

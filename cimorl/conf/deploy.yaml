@@ -4,6 +4,7 @@
 defaults:
   - _schema/deploy@_here_
   - env: resource    # policy=scripted only (a checkpoint brings its own env)
+  - expert: none     # none | mppi | monts: an expert plans each step's action when it fits the period
   - _self_
 
 policy: checkpoint   # checkpoint | scripted (the scenario's scripted controller, no checkpoint)

@@ -104,6 +104,13 @@ class TickClock:
         self._next_tick = None
         self._last_tick = None
 
+    def time_left(self) -> float:
+        """Seconds until the next tick (a full period before an episode's first step): what a
+        controller computing the next action has before its setpoint is late."""
+        if self._next_tick is None:
+            return self.period
+        return self._next_tick - time.monotonic()
+
     def wait(self) -> bool:
         """Sleep until the next tick of the grid; ``True`` if it was already missed."""
         now = time.monotonic()

@@ -16,6 +16,7 @@ from cimorl.algorithms.config import ModelConfig
 
 __all__ = [
     "DeployConfig",
+    "DeployExpertConfig",
     "EnvConfig",
     "EvalConfig",
     "ExperimentConfig",
@@ -132,6 +133,24 @@ class MatchConfig:
 
 
 @dataclass
+class DeployExpertConfig:
+    """The expert in ``cimorl-deploy``'s flight loop (``expert=none|mppi|monts``, ``expert.*``)."""
+
+    kind: str = MISSING  # none | mppi (MOMPPI) | monts (MONTS)
+    samples: int = MISSING  # MPPI samples / MONTS simulations per step
+    horizon: int = MISSING  # imagined steps / tree levels
+    period_s: float | None = MISSING  # seconds per step to fit; null: the loop's own tick
+    margin_s: float = MISSING  # seconds kept free before the deadline
+    smoothing: float = MISSING  # weight of the newest call in the expected latency
+    temperature: float = MISSING  # MPPI
+    branching: int = MISSING  # MONTS
+    c: list[float] = MISSING  # MONTS (c1, c2, c3)
+    risk: float = MISSING  # risk-sensitive V_max with several teams
+    std_floor: float = MISSING
+    max_states: int = MISSING
+
+
+@dataclass
 class DeployConfig:
     """Options of ``cimorl-deploy``; their defaults live in ``cimorl/conf/deploy.yaml``."""
 
@@ -149,3 +168,4 @@ class DeployConfig:
     exchanges: int | None = MISSING  # weight-ODE neighbour exchanges per step; null: training's
     arena: dict[str, Any] = field(default_factory=dict)  # ArenaBox: center (NED m), scale (m)
     mavlink: dict[str, Any] = field(default_factory=dict)  # MAVLinkConfig fields
+    expert: DeployExpertConfig = MISSING  # the expert in the loop (expert=none: the policy alone)

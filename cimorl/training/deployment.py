@@ -10,7 +10,11 @@ returns of the flight; next to them the same policy closed loop in the simulated
 the flight's measured start, and the simulated scenario stepped open loop with the setpoints the
 vehicles were sent, with its position gap to the flight: how well the simulator models these
 vehicles; failsafe counts and loop timing) and ``trajectories.png``. ``dry_run`` flies the
-shipped vehicle simulator on free loopback ports instead of real vehicles.
+shipped vehicle simulator on free loopback ports instead of real vehicles. ``expert`` (``kind``
+``mppi`` / ``monts``) plans each step's action with the checkpoint's policy, critic and archive
+when its expected latency fits the control period, else the step keeps the policy's action
+(:mod:`cimorl.training.flight_expert`); its fallbacks and overruns are flight-log events and in
+the score.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from cimorl.errors import ConfigError
 from cimorl.training.bounds import scripted_policy
 from cimorl.training.checkpoint import load_checkpoint
 from cimorl.training.envs import make_env_factory
+from cimorl.training.flight_expert import budgeted, check_expert_options, flight_planner
 from cimorl.training.matches import policy_from_checkpoint
 from cimorl.training.report import to_jsonable
 
@@ -82,7 +87,9 @@ def _rollout(module: Any, env: TransformedEnv, steps: int, start: TensorDict | N
     given = None if start is None else TensorDict({"state": start}, env.batch_size)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset(given)
-        module(td.clone())  # warm-up: the first call's one-time costs fall before the clock starts
+        # warm-up: the first call's one-time costs fall before the clock starts (an expert's
+        # warm-up also seeds its expected latency)
+        getattr(module, "warm_up", module)(td.clone())
         return env.rollout(steps, module, tensordict=td, auto_reset=False, break_when_any_done=True)
 
 
@@ -134,11 +141,14 @@ def deploy(
     exchanges: int | None = 1,
     arena: Mapping[str, Any] | None = None,
     mavlink: Mapping[str, Any] | None = None,
+    expert: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Fly one mission of ``steps`` control steps with the checkpoint's policy; see the module.
 
     ``checkpoint`` ``None`` flies the scripted controller of ``env``'s scenario
     (:meth:`Scenario.scripted_policy`; ``env`` a ``cimorl-train`` env config), with no weights.
+    ``expert`` is ``cimorl-deploy``'s ``expert.*`` (``kind``: ``none`` | ``mppi`` | ``monts``,
+    ``samples``, ``horizon``, ``period_s``, ``margin_s``, ...; ``None``: the policy alone).
 
     Raises:
         ConfigError: not a checkpoint, a scenario without a MAVLink face or (no checkpoint)
@@ -148,6 +158,13 @@ def deploy(
     from omegaconf import OmegaConf
 
     path, out = (None if checkpoint is None else Path(checkpoint)), Path(out)
+    expert_opts = check_expert_options(expert or {"kind": "none"})
+    planned = expert_opts["kind"] != "none"
+    if planned and path is None:
+        raise ConfigError(
+            f"expert={expert_opts['kind']} plans with a checkpoint's policy, critic and archive: "
+            "give checkpoint=PATH (the scripted controller flies alone)"
+        )
     if importlib.util.find_spec("pymavlink") is None:
         raise ConfigError(
             "cimorl-deploy needs pymavlink: pip install -c constraints.txt -e '.[mavlink]'"
@@ -158,7 +175,8 @@ def deploy(
         env_cfg = OmegaConf.create(dict(env))
         label, source = "scripted", f"env {env_cfg.get('name')!r}"
     else:
-        config = OmegaConf.create(load_checkpoint(path)["config"])
+        saved = load_checkpoint(path)
+        config = OmegaConf.create(saved["config"])
         env_cfg, label, source = config.env, config.algo.name, str(path)
     steps = int(env_cfg.max_steps) if steps is None else int(steps)
     if steps < 1:
@@ -192,8 +210,18 @@ def deploy(
         env = MAVLinkSwarmEnv(
             scenario, connections, base_port=base_port, host=host, seed=seed, **kwargs
         )
+    planner = None
     with env:
         module, acting, predicts, limited = _acting(path, env, weights, exchanges)
+        if planned:
+            planner = flight_planner(saved, env, expert_opts, source)
+            module = budgeted(
+                planner,
+                module,
+                expert_opts,
+                time_left=env.clock.time_left,
+                on_event=lambda kind, **detail: env.recorder.event(kind, count=False, **detail),
+            )
         try:
             td = _rollout(module, acting, steps)
         except MAVLinkStartupError as err:  # nothing is left flying: say it in one paragraph
@@ -201,6 +229,10 @@ def deploy(
     groups = scenario.group_names
     sim = make_env_factory(env_cfg)(1, 0)
     twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
+    if planner is not None:  # the expert on every step: what it promises without a deadline
+        twin_module = budgeted(
+            planner, twin_module, {**expert_opts, "period_s": None}, time_left=None
+        )
     twin = _rollout(twin_module, twin_env, td.shape[0], td[0]["state"].unsqueeze(0))
     twin_env.close()
     gap, replayed = _open_loop(env_cfg, td, log, box)
@@ -226,12 +258,21 @@ def deploy(
             "p50": float(periods.median()),
             "p99": float(periods.quantile(0.99)),
         },
+        "expert": _expert_summary(expert_opts, module if planned else None),
         "files": {k: str(out / v) for k, v in DEPLOY_FILES.items()},
     }
     score = to_jsonable(score)
     (out / DEPLOY_FILES["score"]).write_text(json.dumps(score, indent=2))
     _plot(td, scenario, out / DEPLOY_FILES["trajectories"], label, dry_run)
     return score
+
+
+def _expert_summary(options: Mapping[str, Any], actor: Any) -> dict[str, Any]:
+    """The expert's budget and its flight counts (calls, fallbacks, overruns, latencies)."""
+    if actor is None:
+        return {"kind": "none"}
+    keys = ("kind", "samples", "horizon", "period_s", "margin_s")
+    return {**{k: options[k] for k in keys}, **actor.counts()}
 
 
 def _plot(td, scenario, path: Path, algo: str, dry_run: bool) -> None:

@@ -159,3 +159,40 @@ def test_policy_options_of_the_console_form_are_checked(tmp_path, monkeypatch, c
         ):
             main()
         assert e.value.code == 2 and message in caplog.text, args
+
+
+@pytest.mark.integration
+def test_a_dry_run_with_the_expert_counts_its_fallbacks_and_overruns(
+    checkpoints, tmp_path, monkeypatch, capsys, one_thread
+):
+    """MPPI at a tiny budget flies the tiny policy; every step is the expert's or a fallback."""
+    expert = {"kind": "mppi", "samples": 4, "horizon": 2, "period_s": None, "margin_s": 0.005}
+    score = deploy(checkpoints["cimorl"], tmp_path / "a", dry_run=True, steps=12, expert=expert)
+    summary = score["expert"]
+    assert summary["kind"] == "mppi" and (summary["samples"], summary["horizon"]) == (4, 2)
+    assert summary["calls"] + summary["fallbacks"] == 12 == score["steps"]
+    assert summary["estimate_s"] > 0 and len(score["flight_return"]) == 4
+    events = read_flight_log(tmp_path / "a" / "flight.jsonl")["events"]
+    kinds = [e["event"] for e in events]
+    assert kinds.count("expert_fallback") == summary["fallbacks"]
+    assert kinds.count("expert_overrun") == summary["overruns"]
+    quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
+    argv = [f"checkpoint={checkpoints['cimorl']}", f"out={tmp_path / 'c'}", "steps=3"]
+    argv += ["--dry-run", "expert=monts", "expert.samples=3", "expert.horizon=2"]
+    monkeypatch.setattr(sys, "argv", ["cimorl-deploy", *argv, *quiet])
+    main()
+    printed = capsys.readouterr().out
+    assert "expert monts 3 x 2: acted" in printed and "fallback" in printed, printed
+    assert json.loads((tmp_path / "c" / "score.json").read_text())["expert"]["kind"] == "monts"
+
+
+def test_expert_options_are_checked_before_anything_flies(checkpoints, tmp_path):
+    with pytest.raises(ConfigError, match="expert must be one of"):
+        deploy(checkpoints["cimorl"], tmp_path, dry_run=True, expert={"kind": "ilqr"})
+    with pytest.raises(ConfigError, match=r"expert.samples must be an integer >= 1"):
+        deploy(checkpoints["cimorl"], tmp_path, dry_run=True, expert={"kind": "mppi"})
+    bad_period = {"kind": "mppi", "samples": 2, "horizon": 1, "period_s": 0.0}
+    with pytest.raises(ConfigError, match=r"expert.period_s must be > 0"):
+        deploy(checkpoints["cimorl"], tmp_path, dry_run=True, expert=bad_period)
+    with pytest.raises(ConfigError, match="plans with a checkpoint's policy"):
+        deploy(None, tmp_path, env=RESOURCE, dry_run=True, expert=bad_period | {"period_s": None})

@@ -1,0 +1,9 @@
+# MONTS (Alg. 1) plans each step's action with the checkpoint's policy, critic and archive,
+# when its expected latency fits the control period (else the policy's action: a fallback).
+defaults:
+  - /_schema/deploy_expert@_here_
+  - _base/budget@_here_
+  - _self_
+kind: monts
+samples: 50        # T simulations
+horizon: 10        # D levels per simulation
