@@ -131,8 +131,8 @@ EXTERNAL_PACKAGES = frozenset(
 #: schemas, symbols of the paper's Alg. 1 (``Expand(n)``, ``Tree``) and of its equations (``Xi``)
 NOT_CODE = frozenset({"_schema", "Expand", "Tree", "Xi"})
 
-#: the config groups of ``cimorl-train``: ``algo.gamma`` names a key of one of them
-CONFIG_GROUPS = frozenset({"algo", "env", "experiment", "logger", "model"})
+#: the config groups of ``cimorl-train`` (and ``cimorl-deploy``'s ``expert``): ``algo.gamma`` names a key
+CONFIG_GROUPS = frozenset({"algo", "env", "experiment", "expert", "logger", "model"})
 #: config keys whose values are free-form mappings (their keys are options of what they build)
 FREE_FORM_KEYS = frozenset({"options", "kwargs", "weights"})
 

@@ -133,9 +133,10 @@ class BudgetedExpertActor(TensorDictModuleBase):
     @torch.no_grad()
     def warm_up(self, tensordict: TensorDictBase, calls: int = 2) -> TensorDictBase:
         """Run the policy and ``calls`` expert calls on ``tensordict``, uncounted; the last call's
-        latency seeds the estimate (the first pays one-time costs: allocation, caches)."""
-        if calls < 1:
-            raise ValueError(f"BudgetedExpertActor.warm_up: calls must be >= 1, got {calls}")
+        latency seeds the estimate (the first pays one-time costs: allocation, caches).
+        ``calls=0`` warms the policy only and keeps the estimate."""
+        if calls < 0:
+            raise ValueError(f"BudgetedExpertActor.warm_up: calls must be >= 0, got {calls}")
         tensordict = self.fallback(tensordict)
         for _ in range(calls):
             self.estimate = None

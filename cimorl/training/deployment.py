@@ -87,9 +87,13 @@ def _rollout(module: Any, env: TransformedEnv, steps: int, start: TensorDict | N
     given = None if start is None else TensorDict({"state": start}, env.batch_size)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset(given)
-        # warm-up: the first call's one-time costs fall before the clock starts (an expert's
-        # warm-up also seeds its expected latency)
-        getattr(module, "warm_up", module)(td.clone())
+        # warm-up: the first call's one-time costs fall before the clock starts (an expert
+        # not warmed up yet seeds its expected latency here)
+        warm_up = getattr(module, "warm_up", None)
+        if warm_up is None:
+            module(td.clone())
+        else:
+            warm_up(td.clone(), calls=0 if module.estimate is not None else 2)
         return env.rollout(steps, module, tensordict=td, auto_reset=False, break_when_any_done=True)
 
 
@@ -204,17 +208,27 @@ def deploy(
     out.mkdir(parents=True, exist_ok=True)
     log = out / DEPLOY_FILES["flight_log"]
     kwargs = dict(arena=box, config=link_config, log=log)
+    sim = make_env_factory(env_cfg)(1, 0)
+    twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
+    planner = None
+    if planned:  # built and warmed up before the swarm starts: a slow first call starves no link
+        planner = flight_planner(saved, sim, expert_opts, source)
+        # the twin: the same rule in simulation, the expert where it fits a fixed period
+        period = expert_opts["period_s"] or 1.0 / link_config.rate_hz
+        twin_module = budgeted(
+            planner, twin_module, {**expert_opts, "period_s": period}, time_left=None
+        )
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            twin_module.warm_up(twin_env.reset())
     if dry_run:
         env = MAVLinkSwarmEnv.with_simulator(scenario, seed=seed, **kwargs)
     else:
         env = MAVLinkSwarmEnv(
             scenario, connections, base_port=base_port, host=host, seed=seed, **kwargs
         )
-    planner = None
     with env:
         module, acting, predicts, limited = _acting(path, env, weights, exchanges)
-        if planned:
-            planner = flight_planner(saved, env, expert_opts, source)
+        if planner is not None:
             module = budgeted(
                 planner,
                 module,
@@ -222,17 +236,12 @@ def deploy(
                 time_left=env.clock.time_left,
                 on_event=lambda kind, **detail: env.recorder.event(kind, count=False, **detail),
             )
+            module.estimate = twin_module.estimate  # seeded by the warm-up above
         try:
             td = _rollout(module, acting, steps)
         except MAVLinkStartupError as err:  # nothing is left flying: say it in one paragraph
             raise ConfigError(f"{err}; check the vehicles and the connections") from None
     groups = scenario.group_names
-    sim = make_env_factory(env_cfg)(1, 0)
-    twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
-    if planner is not None:  # the expert on every step: what it promises without a deadline
-        twin_module = budgeted(
-            planner, twin_module, {**expert_opts, "period_s": None}, time_left=None
-        )
     twin = _rollout(twin_module, twin_env, td.shape[0], td[0]["state"].unsqueeze(0))
     twin_env.close()
     gap, replayed = _open_loop(env_cfg, td, log, box)
@@ -258,7 +267,7 @@ def deploy(
             "p50": float(periods.median()),
             "p99": float(periods.quantile(0.99)),
         },
-        "expert": _expert_summary(expert_opts, module if planned else None),
+        "expert": _expert_summary(expert_opts, module if planned else None, twin_module),
         "files": {k: str(out / v) for k, v in DEPLOY_FILES.items()},
     }
     score = to_jsonable(score)
@@ -267,12 +276,13 @@ def deploy(
     return score
 
 
-def _expert_summary(options: Mapping[str, Any], actor: Any) -> dict[str, Any]:
-    """The expert's budget and its flight counts (calls, fallbacks, overruns, latencies)."""
+def _expert_summary(options: Mapping[str, Any], actor: Any, twin: Any) -> dict[str, Any]:
+    """The expert's budget and its counts (calls, fallbacks, overruns, latencies) in the flight,
+    and in the simulated twin (``"simulated"``: the same rule on a fixed ``period_s``)."""
     if actor is None:
         return {"kind": "none"}
     keys = ("kind", "samples", "horizon", "period_s", "margin_s")
-    return {**{k: options[k] for k in keys}, **actor.counts()}
+    return {**{k: options[k] for k in keys}, **actor.counts(), "simulated": twin.counts()}
 
 
 def _plot(td, scenario, path: Path, algo: str, dry_run: bool) -> None:

@@ -140,7 +140,7 @@ def budgeted(
 ) -> BudgetedExpertActor:
     """``policy`` then ``planner`` where it fits: ``expert.period_s`` per step, or (``null``)
     what ``time_left`` says is left of the loop's tick; ``time_left=None`` and no ``period_s``:
-    no deadline (the expert acts on every step, as in the simulated twin)."""
+    no deadline (the expert acts on every step)."""
     period = options.get("period_s")
     if period is None and time_left is None:
         time_left = lambda: math.inf  # noqa: E731 - no clock: no deadline

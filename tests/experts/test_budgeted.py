@@ -175,3 +175,13 @@ def test_bad_options_are_named():
         BudgetedExpertActor(expert, fallback, budget_s=0.05, margin_s=-1)
     with pytest.raises(ValueError, match="smoothing must be in"):
         BudgetedExpertActor(expert, fallback, budget_s=0.05, smoothing=0.0)
+
+
+def test_a_warm_up_without_calls_keeps_a_seeded_estimate():
+    budgeted, planner, _ = actor([0.01])
+    budgeted.estimate = 0.02  # seeded elsewhere (e.g. by a twin sharing the planner)
+    out = budgeted.warm_up(step_td(), calls=0)
+    assert budgeted.estimate == 0.02 and planner.latencies == [0.01]  # the expert did not run
+    assert out["agents", "action"].eq(0).all()
+    with pytest.raises(ValueError, match="calls must be >= 0"):
+        budgeted.warm_up(step_td(), calls=-1)
