@@ -84,9 +84,11 @@ def _acting(
 
 def _rollout(module: Any, env: TransformedEnv, steps: int, start: TensorDict | None = None):
     """One deterministic episode (from ``start``, a ``"state"`` of the env's batch, if given)."""
-    given = None if start is None else TensorDict({"state": start}, env.batch_size)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset(given)
+        td = env.reset()
+        if start is not None:  # a TransformedEnv passes only its state-spec keys on to reset
+            # (its primers'), so the base env branches from ``start``; the primers stay
+            td.update(env.base_env.reset(TensorDict({"state": start}, env.batch_size)))
         # warm-up: the first call's one-time costs fall before the clock starts (an expert
         # not warmed up yet seeds its expected latency here)
         warm_up = getattr(module, "warm_up", None)

@@ -196,3 +196,21 @@ def test_expert_options_are_checked_before_anything_flies(checkpoints, tmp_path)
         deploy(checkpoints["cimorl"], tmp_path, dry_run=True, expert=bad_period)
     with pytest.raises(ConfigError, match="plans with a checkpoint's policy"):
         deploy(None, tmp_path, env=RESOURCE, dry_run=True, expert=bad_period | {"period_s": None})
+
+
+def test_the_simulated_twin_starts_where_the_flight_started(checkpoints):
+    """A primed env (the weight ODE's states) passes only its primers' keys on to reset: the
+    twin must still branch from the flight's measured start, not draw its own."""
+    from omegaconf import OmegaConf
+
+    from cimorl.training.checkpoint import load_checkpoint
+    from cimorl.training.deployment import _acting, _rollout
+    from cimorl.training.envs import make_env_factory
+
+    path = checkpoints["cimorl"]
+    sim = make_env_factory(OmegaConf.create(load_checkpoint(path)["config"]).env)(1, 0)
+    module, env, predicts, _ = _acting(path, sim, None, 1)
+    assert predicts
+    start = sim.scenario.reset((1,), torch.Generator().manual_seed(7))
+    td = _rollout(module, env, 2, start.clone())
+    torch.testing.assert_close(td[:, 0]["state", "pos"], start["pos"])
