@@ -340,3 +340,22 @@ def test_the_recorder_counts_every_flagged_step_and_logs_each_onset_once():
     overruns = [clock.wait() for _ in range(3)]
     assert overruns[0] is False  # a new grid starts one period ahead (later ticks may be late)
     assert len(clock.periods) == 2 and all(p > 0 for p in clock.periods)
+
+
+def test_the_clock_says_how_long_until_its_next_tick(monkeypatch):
+    """What a controller has left before its setpoint is late (a full period before a grid)."""
+    from types import SimpleNamespace
+
+    from cimorl.envs import mavlink_safety
+    from cimorl.envs.mavlink_safety import EventRecorder, TickClock
+
+    now = [100.0]
+    fake = SimpleNamespace(monotonic=lambda: now[0], sleep=lambda s: now.__setitem__(0, now[0] + s))
+    monkeypatch.setattr(mavlink_safety, "time", fake)  # the clock's own time only
+    clock = TickClock(0.05, EventRecorder(0.0))
+    assert clock.time_left() == 0.05  # no grid yet: the episode's first step has a period
+    clock.wait()  # the grid: ticks at 100.05, 100.10, ...
+    now[0] += 0.02
+    assert clock.time_left() == pytest.approx(0.03)
+    clock.restart()
+    assert clock.time_left() == 0.05
