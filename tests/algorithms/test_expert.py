@@ -124,7 +124,10 @@ def test_a_multi_process_collector_trains_with_the_expert(tmp_path):
 def test_guided_training_starts_on_the_script_and_hands_over_to_ppo():
     """``algo=cimorl_guided``: expert_loc is the scripted action; alpha* goes 0 -> 1 (guide)."""
     cfg, env, algo = build(
-        "algo=cimorl_guided", "algo.guide_fraction=0.5", "algo.expert.imitation_steps=0"
+        "algo=cimorl_guided",
+        "algo.guide_fraction=0.5",
+        "algo.expert.imitation_steps=0",
+        "algo.expert.preference=0",  # the weight-blind reference script
     )
     assert isinstance(algo, CIMORLExpert) and isinstance(algo.expert, ScriptedExpert)
     batch = collect(env, algo)
