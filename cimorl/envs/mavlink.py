@@ -130,6 +130,10 @@ class MAVLinkSwarmEnv(EnvBase):
         seed: seed of the env's generator (episode starts).
         log: path of the flight log (JSON lines, :mod:`cimorl.envs.flight_log`), or ``None``.
         logger: a TorchRL ``Logger``: per-step period, holds and telemetry age as scalars.
+        local_state: also write each group's ``(g, "local_state")`` ``[n, ...]``
+            (:meth:`~cimorl.envs.scenario.Scenario.local_state` of the measured state: what each
+            vehicle knows of the world, for a decentralised expert; ignored by a scenario without
+            one). Off by default, as on the simulated face.
     """
 
     #: real-time vehicles: two rollouts with the same seed are not bit-identical
@@ -148,10 +152,12 @@ class MAVLinkSwarmEnv(EnvBase):
         log: Path | str | None = None,
         logger: Any = None,
         device: torch.device | str = "cpu",
+        local_state: bool = False,
         **options: Any,
     ) -> None:
         super().__init__(batch_size=torch.Size([]), device=device)
         self.scenario = sc = _scenario(scenario, options)
+        self.local_state = bool(local_state) and bool(sc.local_state_leaves)
         self.arena = arena or ArenaBox()
         self.config = config or MAVLinkConfig()
         self._pos_shape = tuple(sc.state_leaves["pos"].shape)  # (..., dim), group-major
@@ -231,7 +237,7 @@ class MAVLinkSwarmEnv(EnvBase):
         return env
 
     def _make_specs(self) -> None:
-        obs, act, rew, done = scenario_specs(self.scenario, (), self.device)
+        obs, act, rew, done = scenario_specs(self.scenario, (), self.device, self.local_state)
         n = self.scenario.group_size
         for g in self.scenario.group_names:
             obs[g, "holding"] = Binary(n=n, shape=(n,), dtype=torch.bool, device=self.device)
@@ -284,7 +290,9 @@ class MAVLinkSwarmEnv(EnvBase):
         self.clock.restart()  # the 20 Hz grid starts at the episode's first step
         self.recorder.write("reset", state=state)
         holding = ~self.failsafes.active()
-        return self._output(state, sc.observation_from_state(state), holding, False)
+        out = sc.observation_from_state(state)
+        self._write_local_state(out, state, {g: out[g, "observation"] for g in sc.group_names})
+        return self._output(state, out, holding, False)
 
     def _fly_to(self, state: TensorDict) -> TensorDict:
         """Fly every active vehicle to ``state``'s positions; the state with the measured motion."""
@@ -357,6 +365,7 @@ class MAVLinkSwarmEnv(EnvBase):
         out = sc.observation_from_state(state, computed=(obs, adj))
         for g in sc.group_names:
             out.set((g, "reward"), rew[g])
+        self._write_local_state(out, state, obs)
         held = hold | ~active
         result = self._output(state, out, held, overrun, now)
         self.busy.append(time.monotonic() - entered - self.clock.slept)
@@ -384,6 +393,12 @@ class MAVLinkSwarmEnv(EnvBase):
             if self.periods:
                 self.logger.log_scalar("mavlink/period", self.periods[-1], step=step)
         return result
+
+    def _write_local_state(self, out: TensorDict, state: TensorDict, obs) -> None:
+        """``(g, "local_state")`` of the measured ``state`` into ``out`` (with ``local_state``)."""
+        if self.local_state:
+            for g, local in self.scenario.local_state(state, obs).items():
+                out.set((g, "local_state"), local)
 
     def _in_play(self) -> torch.Tensor:
         """``[V]`` bool: the agents the scenario still has in play (all without an agent mask)."""
@@ -472,7 +487,17 @@ class MAVLinkSwarmEnv(EnvBase):
         }
 
 
-_ENV_KWARGS = {"connections", "base_port", "host", "arena", "config", "log", "logger", "device"}
+_ENV_KWARGS = {
+    "connections",
+    "base_port",
+    "host",
+    "arena",
+    "config",
+    "log",
+    "logger",
+    "device",
+    "local_state",
+}
 
 
 def _clone(generator: torch.Generator) -> torch.Generator:

@@ -43,7 +43,7 @@ def _close_everything():
 
 def make_env(**config) -> MAVLinkSwarmEnv:
     """A 3-vehicle resource env on a fresh simulator (closed after the test)."""
-    kwargs = {k: config.pop(k) for k in ("log", "arena") if k in config}
+    kwargs = {k: config.pop(k) for k in ("log", "arena", "local_state") if k in config}
     env = MAVLinkSwarmEnv.with_simulator(
         "resource", seed=0, config=MAVLinkConfig(**{**NO_FLY, **config}), **kwargs, **OPTIONS
     )
@@ -94,6 +94,29 @@ def test_config_and_connections_are_checked():
         MAVLinkSwarmEnv("resource", connections=["udpin:127.0.0.1:1", "udpin:127.0.0.1:2"])
     with pytest.raises(ValueError, match="unknown scenario"):
         MAVLinkSwarmEnv("racing")
+
+
+def test_local_state_is_opt_in_matches_its_spec_and_the_simulated_face():
+    """``local_state=True``: ``(g, "local_state")`` of the measured state, in the spec (checked by
+    TorchRL's own spec check) and equal to the simulated face's local state of the same state."""
+    from torchrl.envs.utils import check_env_specs
+
+    assert ("agents", "local_state") not in make_env().observation_spec.keys(True)
+    env = make_env(local_state=True)
+    check_env_specs(env, seed=0)
+    sim = ResourceAssignmentEnv(num_envs=1, local_state=True, **OPTIONS)
+    assert (
+        env.observation_spec["agents", "local_state"]
+        == sim.observation_spec["agents", "local_state"][0]
+    )
+    td = env.reset()
+    for out in (td, step(env, hold_still(env) * 0.9)):
+        local = out["agents", "local_state"]
+        assert local.batch_size == torch.Size([3])
+        state = out["state"].unsqueeze(0).clone()  # [1]
+        twin = sim.reset(TensorDict({"state": state}, [1]))["agents", "local_state"][0]
+        assert (twin == local).all(), (twin, local)
+    assert out["agents", "local_state", "supply"].tolist() == out["state", "supply"].tolist()
 
 
 @pytest.mark.integration
