@@ -93,7 +93,8 @@ def _expert_line(expert: dict) -> str:
     p50 = expert["latency_p50_s"]
     latency = "" if p50 is None else f", latency p50 {p50 * 1e3:.1f} ms"
     return (
-        f"\nexpert {expert['kind']} {expert['samples']} x {expert['horizon']}: acted "
+        f"\nexpert {expert['kind']} {expert['samples']} x {expert['horizon']} "
+        f"{'decentralised' if expert['decentralised'] else 'centralised'}: acted "
         f"{expert['calls']} steps, fallback {expert['fallbacks']}, overrun "
         f"{expert['overruns']}{latency} (expected {(expert['estimate_s'] or 0.0) * 1e3:.1f} ms)"
     )

@@ -71,9 +71,12 @@ class ExpertActor(TensorDictModuleBase):
                         "ExpertActor: the tensordict has no privileged 'state' (it plans from "
                         "it; an env that hides its state cannot host a centralised expert)"
                     )
+                hint = ""
+                if isinstance(key, tuple) and key[-1] == "local_state":
+                    hint = "; build the env with local_state=True (it is off by default)"
                 raise ValueError(
                     f"ExpertActor: the tensordict has no {key!r}, which the planner "
-                    f"{type(self.expert).__name__} reads (its in_keys: {self.planner_keys})"
+                    f"{type(self.expert).__name__} reads (its in_keys: {self.planner_keys}){hint}"
                 )
         if self.planner_keys == ["state"]:
             planned_from = tensordict.get("state")

@@ -137,6 +137,7 @@ class DeployExpertConfig:
     """The expert in ``cimorl-deploy``'s flight loop (``expert=none|mppi|monts``, ``expert.*``)."""
 
     kind: str = MISSING  # none | mppi (MOMPPI) | monts (MONTS)
+    decentralised: bool = MISSING  # plan per vehicle from its local state (else from "state")
     samples: int = MISSING  # MPPI samples / MONTS simulations per step
     horizon: int = MISSING  # imagined steps / tree levels
     period_s: float | None = MISSING  # seconds per step to fit; null: the loop's own tick

@@ -14,7 +14,8 @@ shipped vehicle simulator on free loopback ports instead of real vehicles. ``exp
 ``mppi`` / ``monts``) plans each step's action with the checkpoint's policy, critic and archive
 when its expected latency fits the control period, else the step keeps the policy's action
 (:mod:`cimorl.training.flight_expert`); its fallbacks and overruns are flight-log events and in
-the score.
+the score. With ``expert.decentralised`` (the default) each vehicle's expert plans from its own
+``(group, "local_state")``, which the MAVLink face and the twin then write (``local_state=True``).
 """
 
 from __future__ import annotations
@@ -38,7 +39,12 @@ from cimorl.errors import ConfigError
 from cimorl.training.bounds import scripted_policy
 from cimorl.training.checkpoint import load_checkpoint
 from cimorl.training.envs import make_env_factory
-from cimorl.training.flight_expert import budgeted, check_expert_options, flight_planner
+from cimorl.training.flight_expert import (
+    budgeted,
+    check_expert_options,
+    flight_planner,
+    needs_local_state,
+)
 from cimorl.training.matches import policy_from_checkpoint
 from cimorl.training.report import to_jsonable
 
@@ -103,6 +109,16 @@ def _team_return(td: TensorDict, groups: Sequence[str]) -> torch.Tensor:
     """``[K]`` team-mean return of a rollout ``[..., T]``."""
     rewards = torch.cat([td["next", g, "reward"] for g in groups], -2)  # [..., T, N, K]
     return rewards.sum(-3).mean(-2).reshape(-1, rewards.shape[-1])[0]
+
+
+def _simulated(env_cfg: Any, local_state: bool) -> Any:
+    """One simulated env of ``env_cfg``, writing ``(group, "local_state")`` if asked."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(env_cfg, resolve=True)
+    if local_state:
+        cfg["options"] = {**(cfg.get("options") or {}), "local_state": True}
+    return make_env_factory(cfg)(1, 0)
 
 
 def _open_loop(
@@ -209,12 +225,13 @@ def deploy(
         raise ConfigError(f"cimorl-deploy: {err}") from None
     out.mkdir(parents=True, exist_ok=True)
     log = out / DEPLOY_FILES["flight_log"]
-    kwargs = dict(arena=box, config=link_config, log=log)
-    sim = make_env_factory(env_cfg)(1, 0)
+    # the planner is built and warmed up before the swarm starts: a slow first call starves no link
+    planner = flight_planner(saved, probe, expert_opts, source) if planned else None
+    local = planner is not None and needs_local_state(planner)  # a decentralised expert's keys
+    kwargs = dict(arena=box, config=link_config, log=log, local_state=local)
+    sim = _simulated(env_cfg, local)
     twin_module, twin_env, _, _ = _acting(path, sim, weights, exchanges)
-    planner = None
-    if planned:  # built and warmed up before the swarm starts: a slow first call starves no link
-        planner = flight_planner(saved, sim, expert_opts, source)
+    if planned:
         # the twin: the same rule in simulation, the expert where it fits a fixed period
         period = expert_opts["period_s"] or 1.0 / link_config.rate_hz
         twin_module = budgeted(
@@ -283,7 +300,7 @@ def _expert_summary(options: Mapping[str, Any], actor: Any, twin: Any) -> dict[s
     and in the simulated twin (``"simulated"``: the same rule on a fixed ``period_s``)."""
     if actor is None:
         return {"kind": "none"}
-    keys = ("kind", "samples", "horizon", "period_s", "margin_s")
+    keys = ("kind", "decentralised", "samples", "horizon", "period_s", "margin_s")
     return {**{k: options[k] for k in keys}, **actor.counts(), "simulated": twin.counts()}
 
 

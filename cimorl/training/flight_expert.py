@@ -3,7 +3,11 @@
 :func:`flight_planner` builds MOMPPI or MONTS with the checkpoint's own acting chain, vector
 critic and Pareto archive (its utopia and nadir score the plans); :func:`budgeted` puts it behind
 the policy in a :class:`~cimorl.experts.BudgetedExpertActor`, so that it acts only on the steps
-its expected latency fits (``docs/experts.md``, "The expert in the flight loop").
+its expected latency fits (``docs/experts.md``, "The expert in the flight loop"). With
+``expert.decentralised`` (the default) the planner is wrapped in a
+:class:`~cimorl.experts.DecentralisedPlanner`: every vehicle plans in its own partial world from
+its ``(group, "local_state")``, the privileged ``"state"`` unread; :func:`needs_local_state`
+tells the caller to build its envs with ``local_state=True``.
 """
 
 from __future__ import annotations
@@ -18,9 +22,22 @@ from torchrl.envs import EnvBase
 
 from cimorl._utils import scenario_of
 from cimorl.errors import ConfigError
-from cimorl.experts import MOMPPI, MONTS, BudgetedExpertActor, ExpertActor, ExpertPolicy
+from cimorl.experts import (
+    MOMPPI,
+    MONTS,
+    BudgetedExpertActor,
+    DecentralisedPlanner,
+    ExpertActor,
+    ExpertPolicy,
+)
 
-__all__ = ["EXPERT_KINDS", "budgeted", "check_expert_options", "flight_planner"]
+__all__ = [
+    "EXPERT_KINDS",
+    "budgeted",
+    "check_expert_options",
+    "flight_planner",
+    "needs_local_state",
+]
 
 #: the values of ``expert.kind`` (``none``: the policy flies alone)
 EXPERT_KINDS = ("none", "mppi", "monts")
@@ -46,6 +63,10 @@ def check_expert_options(options: Mapping[str, Any]) -> dict[str, Any]:
     opts["kind"] = kind
     if kind == "none":
         return opts
+    if not isinstance(opts["decentralised"], bool):
+        raise ConfigError(
+            f"expert.decentralised must be true or false, got {opts['decentralised']!r}"
+        )
     for key in ("samples", "horizon"):
         value = opts.get(key)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -75,7 +96,8 @@ def flight_planner(
 
     Raises:
         ConfigError: the algorithm has no vector critic or acting chain to plan with, its archive
-            holds no utopia, or a planner option is out of range.
+            holds no utopia, a planner option is out of range, or ``expert.decentralised`` on a
+            scenario without a local state.
     """
     from cimorl.training.checkpoint import load_policy
 
@@ -125,9 +147,16 @@ def flight_planner(
                 c=tuple(opts["c"]),
                 **common,
             )
+        if opts["decentralised"]:
+            planner = DecentralisedPlanner(planner)
     except ValueError as err:
         raise ConfigError(f"expert={opts['kind']}: {err}") from None
     return ExpertActor(planner)
+
+
+def needs_local_state(planner: ExpertActor) -> bool:
+    """Whether ``planner`` reads a ``(group, "local_state")`` (its env needs ``local_state=True``)."""
+    return any(isinstance(k, tuple) and k[-1] == "local_state" for k in planner.planner_keys)
 
 
 def budgeted(

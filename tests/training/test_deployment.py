@@ -165,11 +165,14 @@ def test_policy_options_of_the_console_form_are_checked(tmp_path, monkeypatch, c
 def test_a_dry_run_with_the_expert_counts_its_fallbacks_and_overruns(
     checkpoints, tmp_path, monkeypatch, capsys, one_thread
 ):
-    """MPPI at a tiny budget flies the tiny policy; every step is the expert's or a fallback."""
+    """MPPI at a tiny budget flies the tiny policy; every step is the expert's or a fallback.
+    MPPI is decentralised (the default: each vehicle plans from its local state), MONTS of the
+    console form centralised (``expert.decentralised=false``)."""
     expert = {"kind": "mppi", "samples": 4, "horizon": 2, "period_s": None, "margin_s": 0.005}
     score = deploy(checkpoints["cimorl"], tmp_path / "a", dry_run=True, steps=12, expert=expert)
     summary = score["expert"]
     assert summary["kind"] == "mppi" and (summary["samples"], summary["horizon"]) == (4, 2)
+    assert summary["decentralised"] is True
     assert summary["calls"] + summary["fallbacks"] == 12 == score["steps"]
     assert summary["estimate_s"] > 0 and len(score["flight_return"]) == 4
     events = read_flight_log(tmp_path / "a" / "flight.jsonl")["events"]
@@ -179,11 +182,39 @@ def test_a_dry_run_with_the_expert_counts_its_fallbacks_and_overruns(
     quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
     argv = [f"checkpoint={checkpoints['cimorl']}", f"out={tmp_path / 'c'}", "steps=3"]
     argv += ["--dry-run", "expert=monts", "expert.samples=3", "expert.horizon=2"]
-    monkeypatch.setattr(sys, "argv", ["cimorl-deploy", *argv, *quiet])
+    monkeypatch.setattr(sys, "argv", ["cimorl-deploy", *argv, "expert.decentralised=false", *quiet])
     main()
     printed = capsys.readouterr().out
-    assert "expert monts 3 x 2: acted" in printed and "fallback" in printed, printed
-    assert json.loads((tmp_path / "c" / "score.json").read_text())["expert"]["kind"] == "monts"
+    assert "expert monts 3 x 2 centralised: acted" in printed and "fallback" in printed, printed
+    written = json.loads((tmp_path / "c" / "score.json").read_text())["expert"]
+    assert written["kind"] == "monts" and written["decentralised"] is False
+
+
+@pytest.mark.integration
+def test_a_decentralised_expert_flies_on_local_states_alone(
+    checkpoints, tmp_path, monkeypatch, one_thread
+):
+    """A dry run with the decentralised MPPI at a tiny budget: the flight and its twin write
+    ``(agents, "local_state")``, and the expert, on every step (a fixed period it fits), is
+    handed those and never the privileged ``"state"``."""
+    from cimorl.experts import DecentralisedPlanner
+
+    seen = []
+    plan = DecentralisedPlanner.__call__
+
+    def spy(self, local_state, weights):
+        assert "state" not in local_state.keys(), "the decentralised expert was handed 'state'"
+        seen.append(tuple(local_state["agents", "local_state"].batch_size))
+        return plan(self, local_state, weights)
+
+    monkeypatch.setattr(DecentralisedPlanner, "__call__", spy)
+    expert = {"kind": "mppi", "samples": 2, "horizon": 1, "period_s": 10.0}
+    score = deploy(checkpoints["cimorl"], tmp_path, dry_run=True, steps=4, expert=expert)
+    summary = score["expert"]
+    assert summary["decentralised"] is True
+    assert (summary["calls"], summary["fallbacks"]) == (4, 0), summary
+    assert (summary["simulated"]["calls"], summary["simulated"]["fallbacks"]) == (4, 0)
+    assert (3,) in seen and (1, 3) in seen, seen  # the flight's [n] and the twin's [1, n]
 
 
 def test_expert_options_are_checked_before_anything_flies(checkpoints, tmp_path):

@@ -1,4 +1,5 @@
 # What every cimorl-deploy expert shares (expert.*): its deadline and its planner's constants.
+decentralised: true  # each vehicle plans in its own partial world from its (group, local_state), as a real vehicle must; false: one centralised plan from the privileged state (a comparison)
 period_s: null     # seconds per control step the expert must fit; null: what is left of the loop's own tick (1 / mavlink.rate_hz)
 margin_s: 0.005    # seconds kept free before the deadline (the env's work before the setpoint goes out)
 smoothing: 0.25    # weight of the newest call in the expected latency (an exponential moving average)
