@@ -25,7 +25,9 @@ Failsafes (each logged as an event and counted in :attr:`MAVLinkSwarmEnv.counter
 Holding = a position setpoint at the vehicle's last measured position. Every step reports
 ``(group, "holding")`` and ``(group, "telemetry_age")`` per agent and ``"overrun"`` (the step
 missed its tick). Telemetry age uses the vehicle's clock: ``now - (offset + time_boot_ms)``, the
-offset being the smallest ``receive time - time_boot_ms`` seen (no TIMESYNC).
+offset being the smallest ``receive time - time_boot_ms`` seen (no TIMESYNC). With
+``local_state=True`` every group's ``(group, "local_state")`` (what each vehicle knows of the
+world, for a decentralised expert) is written from the measured state too.
 
 The I/O loops over vehicles (one socket each); the maths (mapping, failsafes, pair distances,
 observations) is batched.
