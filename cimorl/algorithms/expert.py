@@ -23,7 +23,8 @@ from cimorl.algorithms.config import check_choice, check_range
 from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig
 from cimorl.algorithms.registry import register
 from cimorl.errors import ConfigError
-from cimorl.experts import MOMPPI, MONTS, ExpertPolicy, Planner, ScriptedExpert
+from cimorl.experts import ExpertPolicy, Planner, ScriptedExpert
+from cimorl.experts.factory import make_planner
 from cimorl.objectives.ppo_terms import expert_distance, masked_reduce
 
 __all__ = [
@@ -88,9 +89,6 @@ def build_expert(
             "has none (a PettingZoo env cannot be branched from a state)"
         )
     policies = {g: ExpertPolicy.from_modules(m) for g, m in modules.items()}
-    common = dict(
-        gamma=gamma, std_floor=config.std_floor, max_states=config.max_states, risk=config.risk
-    )
     if config.kind == "scripted":
         try:
             return ScriptedExpert(
@@ -104,25 +102,20 @@ def build_expert(
             )
         except ValueError as err:  # no scripted controller: a config error of algo.expert.kind
             raise ConfigError(f"algo.expert.kind=scripted: {err}") from err
-    if config.kind == "mppi":
-        return MOMPPI(
-            scenario,
-            policies,
-            archive,
-            samples=config.samples,
-            horizon=config.horizon,
-            temperature=config.temperature,
-            **common,
-        )
-    return MONTS(
+    return make_planner(
+        config.kind,
         scenario,
         policies,
         archive,
-        simulations=config.samples,
+        samples=config.samples,
         horizon=config.horizon,
+        temperature=config.temperature,
         branching=config.branching,
-        c=tuple(config.c),
-        **common,
+        c=config.c,
+        gamma=gamma,
+        std_floor=config.std_floor,
+        max_states=config.max_states,
+        risk=config.risk,
     )
 
 

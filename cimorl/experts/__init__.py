@@ -6,6 +6,7 @@ from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.experts.actor import ExpertActor
 from cimorl.experts.budgeted import BudgetedExpertActor
 from cimorl.experts.decentralised import DecentralisedPlanner
+from cimorl.experts.factory import PLANNER_KINDS, make_planner
 from cimorl.experts.momppi import MOMPPI, weighted_gaussian
 from cimorl.experts.monts import MONTS
 from cimorl.experts.scripted import ScriptedExpert
@@ -14,6 +15,7 @@ from cimorl.experts.tree import SearchTree
 __all__ = [
     "MOMPPI",
     "MONTS",
+    "PLANNER_KINDS",
     "BudgetedExpertActor",
     "DecentralisedPlanner",
     "ExpertActor",
@@ -21,5 +23,6 @@ __all__ = [
     "Planner",
     "ScriptedExpert",
     "SearchTree",
+    "make_planner",
     "weighted_gaussian",
 ]

@@ -23,13 +23,12 @@ from torchrl.envs import EnvBase
 from cimorl._utils import scenario_of
 from cimorl.errors import ConfigError
 from cimorl.experts import (
-    MOMPPI,
-    MONTS,
     BudgetedExpertActor,
     DecentralisedPlanner,
     ExpertActor,
     ExpertPolicy,
 )
+from cimorl.experts.factory import PLANNER_KINDS, make_planner
 
 __all__ = [
     "EXPERT_KINDS",
@@ -40,7 +39,7 @@ __all__ = [
 ]
 
 #: the values of ``expert.kind`` (``none``: the policy flies alone)
-EXPERT_KINDS = ("none", "mppi", "monts")
+EXPERT_KINDS = ("none", *PLANNER_KINDS)
 
 
 def _budget_defaults() -> dict[str, Any]:
@@ -118,35 +117,19 @@ def flight_planner(
         )
     policies = {g: ExpertPolicy.from_modules(m) for g, m in modules.items()}
     gamma = float(state["config"]["algo"].get("gamma", 0.99))
-    common = dict(
-        gamma=gamma,
-        std_floor=opts["std_floor"],
-        max_states=opts["max_states"],
-        risk=opts["risk"],
-    )
     scenario = scenario_of(env)
     try:
-        if opts["kind"] == "mppi":
-            planner = MOMPPI(
-                scenario,
-                policies,
-                archive,
-                samples=opts["samples"],
-                horizon=opts["horizon"],
-                temperature=opts["temperature"],
-                **common,
-            )
-        else:
-            planner = MONTS(
-                scenario,
-                policies,
-                archive,
-                simulations=opts["samples"],
-                horizon=opts["horizon"],
-                branching=opts["branching"],
-                c=tuple(opts["c"]),
-                **common,
-            )
+        planner = make_planner(
+            opts["kind"],
+            scenario,
+            policies,
+            archive,
+            **{k: opts[k] for k in ("samples", "horizon", "temperature", "branching", "c")},
+            gamma=gamma,
+            std_floor=opts["std_floor"],
+            max_states=opts["max_states"],
+            risk=opts["risk"],
+        )
         if opts["decentralised"]:
             planner = DecentralisedPlanner(planner)
     except ValueError as err:
