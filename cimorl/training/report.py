@@ -17,6 +17,7 @@ from cimorl.training.trainer import LoopState
 __all__ = [
     "SUMMARY_METRICS",
     "conditioned_utility",
+    "learning_curves",
     "objective_names",
     "plot_progress",
     "plot_run",
@@ -145,6 +146,16 @@ def write_metrics(
     return path
 
 
+def learning_curves(history: list[dict[str, float]]) -> dict[str, list[float]]:
+    """Each ``loss_*`` / ``return_obj*`` key of any row, NaN in the rows without it.
+
+    A loss may log on some iterations only (``loss_imitation`` while a guide lasts): the curve
+    has a gap there instead of the plot failing on the first row that lacks it.
+    """
+    keys = dict.fromkeys(k for r in history for k in r if k.startswith(("loss_", "return_obj")))
+    return {k: [float(r.get(k, float("nan"))) for r in history] for k in keys}
+
+
 def plot_progress(
     out: Path,
     state: LoopState,
@@ -226,14 +237,14 @@ def plot_run(
         )
     if state.history:
         steps = [r["frames"] for r in state.history]
-        keys = [k for k in state.history[0] if k.startswith(("loss_", "return_obj"))]
+        curves = learning_curves(state.history)
         labels = {
             k: f"return: {names[int(k.removeprefix('return_obj'))]}"
-            for k in keys
+            for k in curves
             if k.startswith("return_obj") and int(k.removeprefix("return_obj")) < len(names)
         }
         files["learning_curves"] = plot_learning_curves(
-            {k: [r[k] for r in state.history] for k in keys},
+            curves,
             steps,
             out / "learning_curves.png",
             labels=labels,
