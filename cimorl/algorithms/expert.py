@@ -50,9 +50,12 @@ class ExpertConfig:
     risk: float = MISSING  # p of the risk-sensitive V_max (several groups only; the paper: 0.5)
     max_states: int = MISSING  # imagined states (MPPI) / tree nodes (MONTS) in memory at most
     std: float = 0.1  # scripted: the expert's standard deviation (expert_scale)
-    # scripted: how strongly the weights bend the script's choice (ResourceHeuristic's
-    # `preference`; 0: the weight-blind reference script)
+    # scripted: how strongly, and which way, the weights bend the script's choice
+    # (ResourceHeuristic's `preference`: > 0 a weight is importance, < 0 the Tchebycheff
+    # reading; 0: the weight-blind reference script)
     preference: float = 0.0
+    # scripted: the smallest weight ratio the script divides by, in (0, 1] (ResourceHeuristic)
+    ratio_floor: float = 1e-3
     # expert-only minibatch steps after each update while alpha* < 1 (DAgger on the batch's own
     # states, weighted by 1 - alpha*): the imitation a scripted guide needs (docs/experts.md)
     imitation_steps: int = 0
@@ -62,7 +65,8 @@ class ExpertConfig:
         schema builds this dataclass with every field still missing)."""
         check_choice("algo.expert.kind", self.kind, ("mppi", "monts", "scripted"))
         check_range("algo.expert.std", self.std, 0.0, low_open=True)
-        check_range("algo.expert.preference", self.preference, 0.0)
+        check_range("algo.expert.preference", self.preference)
+        check_range("algo.expert.ratio_floor", self.ratio_floor, 0.0, 1.0, low_open=True)
         check_range("algo.expert.imitation_steps", self.imitation_steps, 0)
         check_range("algo.expert.samples", self.samples, 1)
         check_range("algo.expert.horizon", self.horizon, 1)
@@ -99,6 +103,7 @@ def build_expert(
                 std=config.std,
                 max_states=config.max_states,
                 preference=config.preference,
+                ratio_floor=config.ratio_floor,
             )
         except ValueError as err:  # no scripted controller: a config error of algo.expert.kind
             raise ConfigError(f"algo.expert.kind=scripted: {err}") from err

@@ -5,7 +5,8 @@ policy (0 on the normalised scale) and the scenario's scripted controller. Both 
 are **decentralised**: each agent acts from its own ``(group, "observation")`` only (no
 ``"state"``, no adjacency, no other agent's observation), as a deployed policy would. They are
 ``TensorDictModuleBase`` modules that write ``(group, "action")``, so they run wherever a policy
-runs (``evaluate_fixed_weights``, collectors, matches); the reference ones ignore the objective weights (``ResourceHeuristic(preference>0)`` is weight-aware).
+runs (``evaluate_fixed_weights``, collectors, matches); the reference ones ignore the objective
+weights (``ResourceHeuristic(preference=p)``, ``p != 0``, is weight-aware).
 
 * :class:`ResourceHeuristic`: fly to the nearest consumer that still demands what I carry, else
   hold; step away from a teammate that is too close; do not fly out of reach of the last teammate
@@ -18,6 +19,7 @@ Actions are position references (the scenarios' PD law flies the agent there), i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -61,11 +63,15 @@ class ResourceHeuristic(TensorDictModuleBase):
 
     1. **target**: the nearest consumer k whose ``consumers/resources`` entry is non-zero (it
        still demands something i carries: the entry is ``sd_ik (so_i + de_k)``); its position is
-       ``position - consumers/rel_pos[k]``. With ``preference > 0`` and the agent's
-       ``(group, "weights")`` in the input, "nearest" is measured as ``|p_i - ds_k| / r_k^p``
-       with ``r_k = w_k / mean_j w_j`` over the delivery objectives (the first ``K`` weights,
-       one per consumer): a weight favouring consumer k's deliveries sends agents there from
-       farther away; uniform delivery weights give the plain nearest consumer. With nothing left to deliver, i regroups
+       ``position - consumers/rel_pos[k]``. With ``preference != 0`` and the agent's
+       ``(group, "weights")`` in the input, "nearest" is measured as
+       ``|p_i - ds_k| / max(r_k, ratio_floor)^p`` with ``r_k = w_k / mean_j w_j`` over the
+       delivery objectives (the first ``K`` weights, one per consumer). ``p > 0`` reads a weight
+       as importance (the linear utility ``sum_i w_i J_i``): a large ``w_k`` sends agents to k
+       from farther away. ``p < 0`` follows the paper's Tchebycheff utility
+       ``min_i w_i J_i``, whose optimum on a front has ``J_i`` proportional to ``1 / w_i``: a
+       small ``w_k`` makes k's term the binding one, so k is served first. Uniform delivery
+       weights give the plain nearest consumer either way. With nothing left to deliver, i regroups
        (``regroup=True``: flies to the centroid of the teammates it senses, or to the arena's
        centre when it senses none, where busy teammates pass) or holds its position.
     2. **connectivity** (``keep_range`` set): when the nearest sensed teammate is farther than
@@ -88,9 +94,14 @@ class ResourceHeuristic(TensorDictModuleBase):
             default ``comm_range`` of 1.
         regroup: what an agent with nothing left to deliver does: ``True`` flies to its sensed
             teammates' centroid (a relay for the others' links), ``False`` holds.
-        preference: how strongly the delivery weights bend the choice of consumer (the exponent
-            ``p`` above, ``>= 0``); 0 ignores the weights. A weight-aware script is a front of
-            its own: the guide of ``algo=cimorl_guided`` uses it (docs/experts.md).
+        preference: how strongly, and which way, the delivery weights bend the choice of
+            consumer (the exponent ``p`` above, any finite number); 0 ignores the weights. A
+            weight-aware script is a front of its own: the guide of ``algo=cimorl_guided`` uses
+            it (docs/experts.md).
+        ratio_floor: the smallest weight ratio ``r_k`` the distance is divided by, in
+            ``(0, 1]``: with ``p > 0`` a consumer of near-zero weight is at most
+            ``ratio_floor^-p`` times farther than it is (so it is not starved below the random
+            policy's level), with ``p < 0`` at most ``ratio_floor^-p`` times nearer.
 
     Examples:
         >>> from cimorl.envs import ResourceAssignmentEnv
@@ -108,14 +119,18 @@ class ResourceHeuristic(TensorDictModuleBase):
         keep_range: float | None = 0.9,
         regroup: bool = True,
         preference: float = 0.0,
+        ratio_floor: float = 1e-3,
     ) -> None:
         super().__init__()
         for name, value in (("avoid_radius", avoid_radius), ("avoid_step", avoid_step)):
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
-        if not preference >= 0:  # also rejects NaN
-            raise ValueError(f"preference must be >= 0, got {preference}")
+        if not math.isfinite(preference):
+            raise ValueError(f"preference must be a finite number, got {preference}")
+        if not 0 < ratio_floor <= 1:  # also rejects NaN
+            raise ValueError(f"ratio_floor must lie in (0, 1], got {ratio_floor}")
         self.preference = float(preference)
+        self.ratio_floor = float(ratio_floor)
         if keep_range is not None and not keep_range > 0:
             raise ValueError(f"keep_range must be > 0 or None, got {keep_range}")
         self.group = group
@@ -148,7 +163,7 @@ class ResourceHeuristic(TensorDictModuleBase):
             )
         w = weights[..., :k].clamp_min(0.0)
         ratio = w / w.mean(-1, keepdim=True).clamp_min(_EPS)  # 1 for uniform delivery weights
-        return dist / ratio.clamp_min(1e-3).pow(self.preference)
+        return dist / ratio.clamp_min(self.ratio_floor).pow(self.preference)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get((self.group, "observation"))

@@ -10,6 +10,7 @@ delivering behaviour and the weights then move it away where they pay (docs/expe
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import torch
@@ -31,9 +32,12 @@ class ScriptedExpert(Planner):
         archive: the Pareto archive (unused: the script does not score plans).
         gamma: discount (unused; checked like every planner's).
         std: the expert's standard deviation, ``> 0``.
-        preference: ``> 0`` makes the script weight-aware (the script's own ``preference``,
-            :class:`~cimorl.envs.heuristics.ResourceHeuristic`): each agent's weights bend its
+        preference: ``!= 0`` makes the script weight-aware (the script's own ``preference``,
+            :class:`~cimorl.envs.heuristics.ResourceHeuristic`: ``> 0`` reads a weight as
+            importance, ``< 0`` as the Tchebycheff utility does): each agent's weights bend its
             choice, so the guide is a front, not one point. Refused for a script without it.
+        ratio_floor: the script's ``ratio_floor`` (how far a near-zero weight can bend it);
+            ``None`` keeps the script's own.
         max_states: states scripted per call at most (chunks, as every planner).
 
     Examples:
@@ -60,6 +64,7 @@ class ScriptedExpert(Planner):
         max_states: int = 1 << 16,
         risk: float = 0.5,
         preference: float = 0.0,
+        ratio_floor: float | None = None,
     ) -> None:
         super().__init__(scenario, policies, archive, gamma, risk)
         script = scenario.scripted_policy()
@@ -70,15 +75,19 @@ class ScriptedExpert(Planner):
             )
         if not std > 0.0:  # also rejects NaN
             raise ValueError(f"{self.name}: std must be > 0, got {std}")
-        if not preference >= 0.0:
-            raise ValueError(f"{self.name}: preference must be >= 0, got {preference}")
-        if preference > 0.0:
+        if not math.isfinite(preference):
+            raise ValueError(f"{self.name}: preference must be a finite number, got {preference}")
+        if ratio_floor is not None and not 0.0 < ratio_floor <= 1.0:  # also rejects NaN
+            raise ValueError(f"{self.name}: ratio_floor must lie in (0, 1], got {ratio_floor}")
+        if preference != 0.0:
             if not hasattr(script, "preference"):
                 raise ValueError(
                     f"{self.name}: {type(script).__name__} ignores the weights (it has no "
                     f"'preference'); preference={preference} needs a weight-aware script"
                 )
             script.preference = float(preference)
+            if ratio_floor is not None:
+                script.ratio_floor = float(ratio_floor)
         self.script, self.std = script, float(std)
         self.max_states = self._check_int("max_states", max_states)
         self.per_env = 1

@@ -158,8 +158,34 @@ def test_a_weight_aware_guide_reads_each_agents_weights():
     aware = script(batch.select(*keys).clone())["agents", "action"]
     torch.testing.assert_close(batch["agents", "expert_loc"], aware)
     assert not torch.equal(aware, blind)  # the batch's weights do move the guide
-    with pytest.raises(ConfigError, match=r"algo\.expert\.preference"):
-        build("algo=cimorl_guided", "algo.expert.preference=-0.5")
+    with pytest.raises(ConfigError, match=r"algo\.expert\.ratio_floor"):
+        build("algo=cimorl_guided", "algo.expert.ratio_floor=0")
+
+
+def test_a_negative_preference_and_its_floor_reach_the_guide():
+    """``algo.expert.preference < 0`` (the Tchebycheff reading) and ``ratio_floor`` reach the script."""
+    _, env, algo = build(
+        "algo=cimorl_guided", "algo.expert.preference=-0.25", "algo.expert.ratio_floor=0.25"
+    )
+    assert (algo.expert.script.preference, algo.expert.script.ratio_floor) == (-0.25, 0.25)
+    batch = collect(env, algo)
+    with torch.no_grad():
+        algo.prepare(batch)
+    script = scenario_of(env).scripted_policy()
+    script.preference, script.ratio_floor = -0.25, 0.25
+    keys = [("agents", "observation"), ("agents", "weights")]
+    torch.testing.assert_close(
+        batch["agents", "expert_loc"], script(batch.select(*keys).clone())["agents", "action"]
+    )
+
+
+def test_momappo_guided_imitates_the_weight_aware_script():
+    """``algo=momappo_guided``: the guided recipe on MOMAPPO (the baselines table's row)."""
+    _, env, algo = build("algo=momappo_guided", "algo.expert.imitation_steps=2")
+    assert isinstance(algo, MOMAPPOExpert) and isinstance(algo.expert, ScriptedExpert)
+    assert algo.expert.script.preference == 0.5
+    row = algo.update(collect(env, algo))  # alpha* = 0 at the first iteration: it imitates
+    assert row["loss_imitation"] > 0 and row["loss_expert"] > 0
 
 
 def test_imitation_steps_fit_the_policy_to_the_expert_on_the_batch():

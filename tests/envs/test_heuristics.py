@@ -53,6 +53,47 @@ def test_the_weight_aware_script_delivers_more_to_the_favoured_consumer(one_thre
         )
 
 
+def test_a_negative_preference_serves_the_consumer_of_least_weight_first(one_thread):
+    """``preference < 0`` (the Tchebycheff reading): a near-zero ``w_k`` raises k's deliveries."""
+    make_env = lambda n: ResourceAssignmentEnv(num_envs=n, seed=0)  # noqa: E731
+    k = make_env(1).scenario.num_objectives
+    slight = torch.full((2, k), 1.0 / (k - 1))
+    slight[0, 0] = slight[1, 1] = 0.0  # consumer 1, then consumer 2, weigh nothing
+    slight = slight / slight.sum(-1, keepdim=True)
+
+    def returns(policy) -> torch.Tensor:
+        return evaluate_fixed_weights(make_env, policy, slight, 250, seed=0, episodes=8)["returns"]
+
+    blind = returns(ResourceHeuristic())
+    tcheb = returns(ResourceHeuristic(preference=-0.5, ratio_floor=0.1))
+    assert tcheb[0, 0] > blind[0, 0] and tcheb[1, 1] > blind[1, 1], (tcheb, blind)
+
+
+@pytest.mark.parametrize("preference", [1.0, -1.0])
+def test_the_ratio_floor_bounds_how_far_a_weight_moves_a_consumer(preference):
+    """``ratio_floor`` f: the weighted distance is ``d / max(r, f)^p``, so a zero weight moves a
+    consumer by at most ``f^-p``, and ``f = 1`` leaves consumers below the mean untouched."""
+    env = ResourceAssignmentEnv(num_envs=4, seed=3)
+    td = env.reset()
+    k = env.scenario.config.n_consumers
+    weights = torch.rand(
+        4, 5, env.scenario.num_objectives, generator=torch.Generator().manual_seed(0)
+    )
+    weights[..., 0] = 0.0  # consumer 1 weighs nothing
+    td.set(("agents", "weights"), weights)
+    rel = td["agents", "observation", "consumers", "rel_pos"]
+    dist = rel.norm(dim=-1)  # [4, 5, K]
+    r = weights[..., :k] / weights[..., :k].mean(-1, keepdim=True)
+    for floor in (0.2, 1.0):
+        script = ResourceHeuristic(preference=preference, ratio_floor=floor)
+        weighted = script._distance(td, rel)
+        torch.testing.assert_close(weighted, dist / r.clamp_min(floor).pow(preference))
+        torch.testing.assert_close(weighted[..., 0], dist[..., 0] / floor**preference)
+    below = r < 1
+    untouched = ResourceHeuristic(preference=preference, ratio_floor=1.0)._distance(td, rel)
+    torch.testing.assert_close(untouched[below], dist[below])
+
+
 def _poisoned(td, group: str, agent: int):
     """``td`` with every observation entry of agents other than ``agent`` replaced by noise."""
     out = td.clone()
@@ -101,7 +142,9 @@ def test_the_attack_defend_script_beats_random_in_a_match(one_thread):
         (lambda: ResourceHeuristic(avoid_radius=0), "avoid_radius must be > 0, got 0"),
         (lambda: ResourceHeuristic(keep_range=-1.0), "keep_range must be > 0 or None, got -1.0"),
         (lambda: AttackDefendHeuristic(rush=1.5), r"rush must be in \[0, 1\], got 1.5"),
-        (lambda: ResourceHeuristic(preference=-1.0), "preference must be >= 0, got -1.0"),
+        (lambda: ResourceHeuristic(preference=float("nan")), "preference must be a finite"),
+        (lambda: ResourceHeuristic(ratio_floor=0.0), r"ratio_floor must lie in \(0, 1\], got 0"),
+        (lambda: ResourceHeuristic(ratio_floor=1.5), r"ratio_floor must lie in \(0, 1\], got 1"),
     ],
 )
 def test_bad_parameters_are_named(make, message):

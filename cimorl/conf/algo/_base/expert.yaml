@@ -11,4 +11,5 @@ risk: 0.5
 max_states: 65536
 std: 0.1  # scripted: the expert's standard deviation
 imitation_steps: 0  # expert-only minibatch steps after each update while alpha* < 1
-preference: 0.0  # scripted: > 0 makes the guide weight-aware (ResourceHeuristic preference)
+preference: 0.0  # scripted: != 0 makes the guide weight-aware (> 0 importance, < 0 Tchebycheff)
+ratio_floor: 0.001  # scripted: the smallest weight ratio the weight-aware script divides by
