@@ -77,6 +77,20 @@ def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path):
     check_run(tmp_path, summary)
 
 
+def test_the_readme_job_runs_guided_with_relative_actions(tmp_path):
+    """``cimorl-train +preset=guided`` (the README's main job) at TINY's sizes: TINY's budget wins
+    over the preset's, the script guides and imitation steps run, the actions are relative."""
+    cfg = make_cfg("+preset=guided")
+    assert cfg.experiment.total_frames == 40 and cfg.model.action_reference == "relative"
+    summary = train(cfg, tmp_path)
+    check_run(tmp_path, summary)
+    assert summary["algo"] == "cimorl_guided"
+    rows = json.loads((tmp_path / "metrics.json").read_text())["evaluations"]
+    assert rows, "no evaluation row"
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "loss_imitation" in header
+
+
 @pytest.mark.parametrize(
     "algo", tiered(["cimorl", "momappo", "cimorl_mppi", "cimorl_ts"], ["cimorl"])
 )
@@ -256,6 +270,25 @@ def test_presets_change_what_they_say_and_nothing_else():
         fast[group] = {k: v for k, v in fast[group].items() if v == base[group][k]}
         base[group] = {k: v for k, v in base[group].items() if k in fast[group]}
     assert fast == base
+
+
+def test_the_guided_presets_are_the_guided_algorithm_relative_actions_and_their_budget():
+    with initialize_config_module("cimorl.conf", version_base="1.3"):
+        base = OmegaConf.to_container(compose("config"))
+        guided = OmegaConf.to_container(compose("config", overrides=["+preset=guided"]))
+        cpu60 = OmegaConf.to_container(compose("config", overrides=["+preset=cpu60"]))
+        algo = OmegaConf.to_container(compose("config", overrides=["algo=cimorl_guided"]))
+    assert guided["algo"] == algo["algo"] and guided["algo"]["expert"]["imitation_steps"] == 100
+    relative = {**base["model"], "action_reference": "relative", "action_reach": 1.0}
+    assert guided["model"] == cpu60["model"] == relative
+    assert guided["experiment"] == {**base["experiment"], "total_frames": 30000}
+    assert cpu60["experiment"] == {**base["experiment"], "total_frames": 100000}
+    assert cpu60["algo"]["expert"].pop("imitation_steps") == 400  # the study's measured recipe
+    guided["algo"]["expert"].pop("imitation_steps")
+    assert cpu60["algo"] == guided["algo"]
+    rest = {k: v for k, v in base.items() if k not in ("algo", "model", "experiment")}
+    for cfg in (guided, cpu60):  # nothing else moves
+        assert {k: v for k, v in cfg.items() if k not in ("algo", "model", "experiment")} == rest
 
 
 def _cli(*args: str, cwd: Path, code: int = 0) -> str:

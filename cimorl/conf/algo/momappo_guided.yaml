@@ -14,5 +14,5 @@ guide_fraction: 1.0
 expert:
   kind: scripted
   std: 0.1
-  imitation_steps: 400
+  imitation_steps: 100  # as cimorl_guided (400 in +preset=cpu60)
   preference: 0.5

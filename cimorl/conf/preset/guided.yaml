@@ -1,10 +1,11 @@
 # @package _global_
-# The guided recipe at the README's budget: `cimorl-train +preset=guided`. CIMORL guided by the
-# weight-aware scripted controller (algo=cimorl_guided with algo.expert.preference), actions
-# relative to the agent's own position (docs/experts.md, "Guided training"; measured in
-# docs/benchmarks.md, "Levers tried against the scripted controller").
+# The README's main job: `cimorl-train +preset=guided`, the recipe that learns within its budget.
+# CIMORL guided by the weight-aware scripted controller (algo=cimorl_guided: 100 DAgger steps per
+# batch while the guide fades), actions relative to the agent's own position with reach 1.0
+# (model=relative), 30k frames: about the plain default's wall time (docs/experts.md, "Guided
+# training"; measured in docs/benchmarks.md, "The README job").
 defaults:
   - override /algo: cimorl_guided
-model:
-  action_reference: relative
-  action_reach: 1.0
+  - override /model: relative
+experiment:
+  total_frames: 30000
