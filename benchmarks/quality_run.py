@@ -72,6 +72,8 @@ COLLISION = -2
 SAFETY = ("collision", "connectivity")
 #: a config's name: one directory level under OUT
 _NAME = re.compile(r"[A-Za-z0-9][\w.\-]*")
+#: a token NAME=KEY=VALUE (or NAME=+KEY=VALUE): a config, never a valid override
+_SECOND_CONFIG = re.compile(r"[A-Za-z0-9][\w.\-]*=[+~]*[A-Za-z_][\w.\-/@]*=.*")
 #: the jobs' own record of what they were asked to run
 JOB_FILE = "study_job.json"
 
@@ -93,6 +95,12 @@ def parse_study(specs: list[list[str]] | None) -> dict[str, list[str]]:
         else:
             name, _, rest = first.partition("=")
             entries = {name: [o for t in (rest, *tokens[1:]) if t for o in shlex.split(t)]}
+            for token in entries[name]:
+                if _SECOND_CONFIG.fullmatch(token):  # "b=algo=x": a second config, not an override
+                    raise ValueError(
+                        f"--study {name}: {token!r} names another config; give each config its "
+                        f"own --study (--study {first} --study {token})"
+                    )
         for name, overrides in entries.items():
             if not _NAME.fullmatch(name):
                 raise ValueError(

@@ -232,6 +232,9 @@ def test_study_configs_from_the_command_line_and_from_a_file(study, tmp_path):
         study.parse_study([["a"], ["a=seed=1"]])
     with pytest.raises(ValueError, match="names a directory"):
         study.parse_study([["../up=seed=1"]])
+    # two configs after one --study (nargs): refused, not read as overrides of the first
+    with pytest.raises(ValueError, match=r"'b=\+preset=cpu60' names another config"):
+        study.parse_study([["a=algo=momix", "b=+preset=cpu60", "algo=momappo"]])
     (tmp_path / "bad.yaml").write_text("a: {seed: 1}\n")
     with pytest.raises(ValueError, match="config 'a' must list its overrides"):
         study.parse_study([[str(tmp_path / "bad.yaml")]])
