@@ -22,6 +22,7 @@ __all__ = [
     "plot_progress",
     "plot_run",
     "scripted_comparison",
+    "tchebycheff_favouring",
     "to_jsonable",
     "write_csv",
     "write_metrics",
@@ -58,24 +59,44 @@ def conditioned_utility(normalised_returns: Any, weights: Any, rho: float) -> fl
     )
 
 
+def tchebycheff_favouring(weights: Any) -> np.ndarray:
+    """Per objective k, the index of the weight whose Tchebycheff optimum gives k the largest share.
+
+    ``max min_i w_i J_i`` on a front of fixed sum is reached at ``J_i`` proportional to
+    ``1 / w_i``: the utility favours objective k most at the weight maximising
+    ``(1 / w_k) / sum_j (1 / w_j)``, the one whose ``w_k`` is smallest relative to the others.
+    That is the opposite of ``weights[:, k].argmax()`` (a weight read as importance, the linear
+    utility's reading). ``weights [W, K]`` on the simplex; zeros count as ``1e-12``.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2 or w.shape[0] == 0:
+        raise ValueError(f"tchebycheff_favouring needs weights [W, K], got shape {w.shape}")
+    inverse = 1.0 / np.maximum(w, 1e-12)  # [W, K]
+    return (inverse / inverse.sum(-1, keepdims=True)).argmax(0)  # [K]
+
+
 def scripted_comparison(
     normalised_returns: Any, weights: Any, scripted: Any, rho: float, metrics: dict[str, Any]
 ) -> dict[str, Any]:
     """How an evaluation compares with the scripted controller's level ``scripted [K]``.
 
     Per objective k, the policy's normalised return at the evaluation weight that favours k most
-    (``weights[:, k].argmax()``) against the script's; the script's expected utility (one point:
-    the front's and the conditioned one coincide) and hypervolume against the policy's
-    (``metrics``: the evaluation's rollout metrics).
+    (``weights[:, k].argmax()``, a weight read as importance) against the script's; the same at
+    the weight the Tchebycheff utility favours k most (:func:`tchebycheff_favouring`); the
+    script's expected utility (one point: the front's and the conditioned one coincide) and
+    hypervolume against the policy's (``metrics``: the evaluation's rollout metrics).
     """
     returns = np.asarray(normalised_returns, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
     level = np.asarray(scripted, dtype=np.float64)
-    favoured = returns[w.argmax(0), np.arange(w.shape[1])]  # [K]
+    k = np.arange(w.shape[1])
+    favoured = returns[w.argmax(0), k]  # [K]
+    tchebycheff = returns[tchebycheff_favouring(w), k]  # [K]
     script_eu = conditioned_utility(np.tile(level, (w.shape[0], 1)), w, rho)
     return {
         "scripted_normalised": level.tolist(),
         "at_favouring_weight": favoured.tolist(),
+        "at_tchebycheff_favouring_weight": tchebycheff.tolist(),
         "objectives_above": int((favoured > level).sum()),
         "scripted_expected_utility": script_eu,
         "expected_utility_conditioned": metrics["expected_utility_conditioned"],
