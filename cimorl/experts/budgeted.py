@@ -6,7 +6,10 @@ first (cheap), then runs the expert only if its expected latency (an exponential
 of its recent calls, seeded by :meth:`~BudgetedExpertActor.warm_up`) fits in what is left of the
 period; otherwise the step keeps the policy's action (a *fallback*). An expert call that took
 longer than what was left is an *overrun*. Both are counted and reported through ``on_event``;
-``"expert_acted"`` (bool ``[*B, 1]``) says which steps the expert's action was taken.
+``"expert_acted"`` (bool ``[*B, 1]``) says which steps the expert's action was taken. Each
+fallback shrinks the estimate by ``forget``, so one slow call (a busy tick, a cold cache) does
+not shut the expert out for the rest of the flight: it is tried again once the shrunk estimate
+fits, and a call that is still too slow puts the estimate back up (one overrun per retry).
 """
 
 from __future__ import annotations
@@ -41,6 +44,9 @@ class BudgetedExpertActor(TensorDictModuleBase):
         margin_s: seconds kept free before the deadline (the work between the action and the
             tick, e.g. sending the setpoints).
         smoothing: weight of the newest call in the latency average (``1``: the last call).
+        forget: factor applied to the estimate at each fallback, in ``(0, 1]``: an estimate
+            ``x`` times what is left is retried after about ``ln(x) / -ln(forget)`` fallbacks
+            (0.99: ~70 steps for 2x, 3.5 s at 20 Hz); ``1`` never retries.
         timer: the clock that measures the expert and ``budget_s`` (``time.perf_counter``).
         on_event: called as ``on_event(kind, **detail)`` for each ``"expert_fallback"``
             (``expected``, ``left``) and ``"expert_overrun"`` (``latency``, ``left``), e.g. the
@@ -63,6 +69,7 @@ class BudgetedExpertActor(TensorDictModuleBase):
         time_left: Callable[[], float] | None = None,
         margin_s: float = 0.0,
         smoothing: float = 0.25,
+        forget: float = 0.99,
         timer: Callable[[], float] = time.perf_counter,
         on_event: Callable[..., Any] | None = None,
     ) -> None:
@@ -78,10 +85,13 @@ class BudgetedExpertActor(TensorDictModuleBase):
             raise ValueError(f"BudgetedExpertActor: margin_s must be >= 0 s, got {margin_s}")
         if not 0.0 < smoothing <= 1.0:
             raise ValueError(f"BudgetedExpertActor: smoothing must be in (0, 1], got {smoothing}")
+        if not 0.0 < forget <= 1.0:
+            raise ValueError(f"BudgetedExpertActor: forget must be in (0, 1], got {forget}")
         self.expert, self.fallback = expert, fallback
         self.budget_s = None if budget_s is None else float(budget_s)
         self.time_left = time_left
         self.margin_s, self.smoothing = float(margin_s), float(smoothing)
+        self.forget = float(forget)
         self.timer, self.on_event = timer, on_event
         self.in_keys = list(dict.fromkeys([*getattr(fallback, "in_keys", []), *expert.in_keys]))
         actions = [(g, "action") for g in expert.expert.groups]
@@ -153,6 +163,7 @@ class BudgetedExpertActor(TensorDictModuleBase):
         if not acted:
             self.fallbacks += 1
             self._report("expert_fallback", expected=self.estimate, left=left)
+            self.estimate *= self.forget  # tried again once the shrunk estimate fits
             return tensordict
         latency = self._timed_expert(tensordict)
         self.calls += 1

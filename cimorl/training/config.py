@@ -143,6 +143,7 @@ class DeployExpertConfig:
     period_s: float | None = MISSING  # seconds per step to fit; null: the loop's own tick
     margin_s: float = MISSING  # seconds kept free before the deadline
     smoothing: float = MISSING  # weight of the newest call in the expected latency
+    forget: float = MISSING  # factor on the expected latency at each fallback (1: never retry)
     temperature: float = MISSING  # MPPI
     branching: int = MISSING  # MONTS
     c: list[float] = MISSING  # MONTS (c1, c2, c3)

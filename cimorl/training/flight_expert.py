@@ -79,6 +79,8 @@ def check_expert_options(options: Mapping[str, Any]) -> dict[str, Any]:
         raise ConfigError(f"expert.margin_s must be >= 0 s, got {opts['margin_s']}")
     if not 0.0 < opts.get("smoothing", 0.25) <= 1.0:
         raise ConfigError(f"expert.smoothing must be in (0, 1], got {opts['smoothing']}")
+    if not 0.0 < opts.get("forget", 0.99) <= 1.0:
+        raise ConfigError(f"expert.forget must be in (0, 1], got {opts['forget']}")
     return opts
 
 
@@ -163,5 +165,6 @@ def budgeted(
         time_left=None if period is not None else time_left,
         margin_s=options["margin_s"],
         smoothing=options["smoothing"],
+        forget=options.get("forget", 0.99),
         on_event=on_event,
     )

@@ -101,6 +101,24 @@ def test_a_call_that_runs_past_the_time_left_is_an_overrun_and_raises_the_estima
     assert budgeted.counts()["latency_max_s"] == pytest.approx(0.09)
 
 
+def test_a_slow_spell_is_retried_once_the_forgotten_estimate_fits():
+    """Each fallback shrinks the estimate by ``forget``: after one slow call the expert is tried
+    again after ``ceil(ln(x) / -ln(forget))`` fallbacks; ``forget=1`` never tries again."""
+    budgeted, planner, _ = actor([0.2, 0.01], smoothing=1.0, forget=0.5)
+    budgeted(step_td())  # no estimate yet: it acts, and takes 0.2 s (an overrun)
+    assert budgeted.estimate == pytest.approx(0.2) and budgeted.overruns == 1
+    acted = [bool(budgeted(step_td())["expert_acted"].item()) for _ in range(3)]
+    # 0.2 -> 0.1 -> 0.05 (fits 0.05): two fallbacks, then the retry, on time at 0.01 s
+    assert acted == [False, False, True]
+    assert (budgeted.fallbacks, budgeted.calls, budgeted.estimate) == (2, 2, pytest.approx(0.01))
+    assert planner.latencies == []
+
+    stuck, _, _ = actor([0.2], smoothing=1.0, forget=1.0)
+    stuck(step_td())
+    assert not any(stuck(step_td())["expert_acted"].item() for _ in range(50))
+    assert stuck.estimate == pytest.approx(0.2)
+
+
 def test_the_policys_time_and_the_margin_come_off_the_budget():
     clock = Clock()
     planner = SlowPlanner(clock, [0.03, 0.03])
@@ -134,9 +152,9 @@ def test_without_a_warm_up_the_first_call_seeds_the_estimate_and_counts():
     budgeted(step_td())  # nothing known yet: the expert runs (and is late)
     assert (budgeted.calls, budgeted.overruns) == (1, 1) and budgeted.estimate == 0.2
     budgeted(step_td())
-    assert budgeted.fallbacks == 1
+    assert budgeted.fallbacks == 1 and budgeted.estimate == pytest.approx(0.2 * 0.99)  # forget
     budgeted.reset_counts()
-    assert budgeted.counts()["calls"] == 0 and budgeted.estimate == 0.2
+    assert budgeted.counts()["calls"] == 0 and budgeted.estimate == pytest.approx(0.198)
 
 
 def test_every_step_carries_the_same_keys_whichever_acted():
@@ -175,6 +193,8 @@ def test_bad_options_are_named():
         BudgetedExpertActor(expert, fallback, budget_s=0.05, margin_s=-1)
     with pytest.raises(ValueError, match="smoothing must be in"):
         BudgetedExpertActor(expert, fallback, budget_s=0.05, smoothing=0.0)
+    with pytest.raises(ValueError, match=r"forget must be in \(0, 1\], got 0"):
+        BudgetedExpertActor(expert, fallback, budget_s=0.05, forget=0.0)
 
 
 def test_a_warm_up_without_calls_keeps_a_seeded_estimate():
