@@ -189,7 +189,7 @@ def plot_progress(
 
     * ``front.png``: the rollout fronts (undiscounted, normalised) of the first and the last
       evaluation, or of ``final`` = ``(evaluator, initial, final)``: the final evaluation's
-      (its own starts and bounds);
+      (its own starts and bounds), and the scripted controller's point on the same starts;
     * ``objectives.png``: per objective, the normalised return against the frames.
     """
     from cimorl.plots import plot_front, plot_objective_curves
@@ -204,6 +204,9 @@ def plot_progress(
             front_from_returns(np.asarray(last["returns"]))
         ),
     }
+    script = ends.bounds.scripted_normalised()
+    if script is not None:  # the reference a learned front should reach beyond
+        fronts["scripted controller"] = script[None]
     bounds = evaluator.bounds
     front = plot_front(
         fronts, out / "front.png", objective_names=names, title=f"{title}: normalised returns"

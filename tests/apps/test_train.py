@@ -71,10 +71,25 @@ FAMILIES = ("cimorl", "cimorl_mppi", "momix", "momappo_multi")
 
 
 @pytest.mark.parametrize("algo", tiered(ALGOS, FAMILIES))
-def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path):
+def test_every_algo_runs_on_the_resource_scenario(algo, tmp_path, monkeypatch):
     plots = ["experiment.plots=true"] if algo == "cimorl" else []  # the figures, once
+    import cimorl.plots
+
+    drawn, plot_front = [], cimorl.plots.plot_front
+    monkeypatch.setattr(
+        cimorl.plots,
+        "plot_front",
+        lambda points, *a, **kw: drawn.append(points) or plot_front(points, *a, **kw),
+    )
     summary = train(make_cfg(f"algo={algo}", *NEEDS.get(algo, []), *plots), tmp_path)
     check_run(tmp_path, summary)
+    if plots:  # front.png carries the scripted controller's point beside the fronts
+        rollouts = [d for d in drawn if isinstance(d, dict) and "scripted controller" in d]
+        assert rollouts, [list(d) if isinstance(d, dict) else type(d) for d in drawn]
+        level = json.loads((tmp_path / "metrics.json").read_text())["summary"]["vs_scripted"]
+        np.testing.assert_allclose(
+            rollouts[-1]["scripted controller"][0], level["scripted_normalised"]
+        )
 
 
 def test_the_readme_job_runs_guided_with_relative_actions(tmp_path):
