@@ -60,6 +60,15 @@ TINY_RUNS = {
         "env.options.n_teams=2",
         "env.options.n_agents=2",
     ],
+    # the guided recipe against two scripted teams (env.options.scripted_teams)
+    "vs_scripted": [
+        "algo=cimorl_guided",
+        "algo.expert.preference=0",
+        "env=attack_defend",
+        "env.options.n_teams=3",
+        "env.options.n_agents=2",
+        "env.options.scripted_teams=2",
+    ],
     # off-policy, discrete moves, one mixer per team
     "momix": ["algo=momix", "env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"],
 }

@@ -14,6 +14,7 @@ from cimorl.envs.discrete import (
 )
 from cimorl.envs.heuristics import AttackDefendHeuristic, ResourceHeuristic
 from cimorl.envs.mavlink import ArenaBox, MAVLinkConfig, MAVLinkStartupError, MAVLinkSwarmEnv
+from cimorl.envs.opponents import ScriptedOpponents
 from cimorl.envs.pettingzoo_env import MOPettingZooWrapper, ScenarioParallelEnv
 from cimorl.envs.pettingzoo_factory import make_pettingzoo_env
 from cimorl.envs.resource import (
@@ -54,6 +55,7 @@ __all__ = [
     "Scenario",
     "ScenarioEnv",
     "ScenarioParallelEnv",
+    "ScriptedOpponents",
     "compass_directions",
     "compass_reference",
     "make_pettingzoo_env",

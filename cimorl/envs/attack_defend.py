@@ -63,6 +63,7 @@ from cimorl.envs._common import motion, scenario_from
 from cimorl.envs._geometry import pairwise_distance
 from cimorl.envs.configs import AttackDefendConfig
 from cimorl.envs.heuristics import AttackDefendHeuristic
+from cimorl.envs.opponents import ScriptedOpponents, configured_controller
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
 from cimorl.envs.scenario import LeafSpec, Scenario, check_single
 from cimorl.envs.torchrl_env import ScenarioEnv
@@ -550,8 +551,32 @@ class AttackDefendScenario(Scenario):
         return dict(zip(self.group_names, x.unbind(dim), strict=True))
 
 
-def _scenario(config: AttackDefendConfig | None, options: dict, where: str) -> AttackDefendScenario:
-    return scenario_from(AttackDefendScenario, AttackDefendConfig, config, options, where)
+def _scenario(
+    config: AttackDefendConfig | None,
+    options: dict,
+    where: str,
+    scripted_teams: int = 0,
+    script: Mapping[str, Any] | None = None,
+) -> AttackDefendScenario | ScriptedOpponents:
+    """The scenario of a face; with ``scripted_teams`` its last teams played by the script."""
+    scenario = scenario_from(AttackDefendScenario, AttackDefendConfig, config, options, where)
+    t = scenario.n_teams
+    if isinstance(scripted_teams, bool) or not isinstance(scripted_teams, int):
+        raise ValueError(f"{where}: scripted_teams must be an integer, got {scripted_teams!r}")
+    if not 0 <= scripted_teams < t:
+        raise ValueError(
+            f"{where}: scripted_teams must be in [0, n_teams - 1] = [0, {t - 1}] (one team at "
+            f"least is learned), got {scripted_teams}"
+        )
+    if not scripted_teams:
+        if script:
+            raise ValueError(f"{where}: script options {dict(script)} need scripted_teams >= 1")
+        return scenario
+    try:
+        controller = configured_controller(scenario.scripted_policy(), script)
+    except ValueError as err:
+        raise ValueError(f"{where}: script {err}") from None
+    return ScriptedOpponents(scenario, scenario.group_names[t - scripted_teams :], controller)
 
 
 class AttackDefendEnv(ScenarioEnv):
@@ -560,7 +585,10 @@ class AttackDefendEnv(ScenarioEnv):
     One group per team (``"team_0"`` ... ``"team_{T-1}"``), each of n agents, with the keys of
     :class:`~cimorl.envs.torchrl_env.ScenarioEnv` plus ``(group, "mask")`` ``[num_envs, n]``: the
     agents still alive. Keyword options are the fields of :class:`AttackDefendConfig` (an unknown
-    one raises).
+    one raises). ``scripted_teams=m`` has the last m teams played by the scripted controller
+    (:class:`~cimorl.envs.opponents.ScriptedOpponents`; ``script`` overrides
+    :class:`~cimorl.envs.heuristics.AttackDefendHeuristic`'s arguments, e.g. ``{"rush": 0.8}``):
+    the env's groups are then the first ``T - m`` teams only, trained against the script.
 
     Examples:
         >>> env = AttackDefendEnv(num_envs=16, seed=0)
@@ -577,10 +605,12 @@ class AttackDefendEnv(ScenarioEnv):
         validate_actions: bool = True,
         config: AttackDefendConfig | None = None,
         local_state: bool = False,
+        scripted_teams: int = 0,
+        script: Mapping[str, Any] | None = None,
         **options,
     ) -> None:
         super().__init__(
-            _scenario(config, options, type(self).__name__),
+            _scenario(config, options, type(self).__name__, scripted_teams, script),
             num_envs,
             device,
             seed,
@@ -602,7 +632,8 @@ class AttackDefendParallelEnv(ScenarioParallelEnv):
     ``[velocity (dim), position (dim), safe_areas/rel_pos (T*dim), teammates/rel_pos ((n-1)*dim),
     teammates/mask (n-1), opponents/rel_pos ((T-1)*n*dim), opponents/mask ((T-1)*n)]``, each leaf
     flattened C-order (``opponents`` slot m, agent j at ``(m * n + j) * dim``), masks as 0/1;
-    ``observation_layout()`` gives the slices.
+    ``observation_layout()`` gives the slices. ``scripted_teams`` and ``script`` as in
+    :class:`AttackDefendEnv` (the scripted teams' agents are not PettingZoo agents).
     """
 
     metadata = {"render_modes": [], "name": "cimorl_attack_defend_v0"}
@@ -614,10 +645,12 @@ class AttackDefendParallelEnv(ScenarioParallelEnv):
         config: AttackDefendConfig | None = None,
         keep_inactive: bool = False,
         local_state: bool = False,
+        scripted_teams: int = 0,
+        script: Mapping[str, Any] | None = None,
         **options,
     ) -> None:
         super().__init__(
-            _scenario(config, options, type(self).__name__),
+            _scenario(config, options, type(self).__name__, scripted_teams, script),
             flatten,
             device,
             keep_inactive,

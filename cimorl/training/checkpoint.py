@@ -155,7 +155,15 @@ def _check_same_algorithm(algorithm: Algorithm, state: dict[str, Any], config: A
     fresh algorithm has not filled yet (an optimiser's moments, an empty replay buffer) are
     skipped.
     """
-    extra, missing = _layout_difference(algorithm.state_dict(), state["algorithm"])
+    fresh, saved = algorithm.state_dict(), state["algorithm"]
+    # loss buffers are kept per group: a policy trained against scripted teams has fewer groups
+    # than the match it plays in (its shared networks fit every team); compare the common ones
+    mine, theirs = fresh.get("loss_buffers"), saved.get("loss_buffers")
+    if isinstance(mine, dict) and isinstance(theirs, dict):
+        common = set(mine) & set(theirs)
+        fresh = {**fresh, "loss_buffers": {g: v for g, v in mine.items() if g in common}}
+        saved = {**saved, "loss_buffers": {g: v for g, v in theirs.items() if g in common}}
+    extra, missing = _layout_difference(fresh, saved)
     if not (extra or missing):
         return
     name = config.algo.get("algorithm")

@@ -18,7 +18,6 @@ paper's scenarios a–c: every policy plays every team once.
 from __future__ import annotations
 
 import csv
-import inspect
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, Transform, TransformedEn
 from torchrl.envs.utils import step_mdp
 
 from cimorl._utils import scenario_of
+from cimorl.envs.opponents import configured_controller
 from cimorl.errors import ConfigError
 
 __all__ = [
@@ -145,20 +145,10 @@ def policy_from_script(
             "the match env's scenario has no scripted controller (Scenario.scripted_policy)"
         )
     options = dict(options or {})
-    module = base
-    if options:
-        params = [p for p in inspect.signature(type(base)).parameters if p != "self"]
-        unknown = sorted(set(options) - set(params))
-        if unknown:
-            raise ConfigError(
-                f"scripted option(s) {unknown} are not arguments of {type(base).__name__}; "
-                f"it takes {params}"
-            )
-        kwargs = {p: getattr(base, p) for p in params if hasattr(base, p)}
-        try:
-            module = type(base)(**{**kwargs, **options})
-        except (TypeError, ValueError) as err:
-            raise ConfigError(f"scripted options {options}: {err}") from None
+    try:
+        module = configured_controller(base, options)
+    except ValueError as err:
+        raise ConfigError(f"scripted {err}") from None
     label = name or (
         SCRIPTED
         + (" (" + ", ".join(f"{k}={v}" for k, v in options.items()) + ")" if options else "")
@@ -370,6 +360,9 @@ def run_tournament(
                 f"{path} was trained on env {cfg.env.name!r}, {paths[0]} on "
                 f"{env_cfg.name!r}: every policy of a match must come from the same scenario"
             )
+    if "options" in env_cfg:  # trained against scripted teams: a match plays every team
+        for key in ("scripted_teams", "script"):
+            env_cfg.options.pop(key, None)
     options = dict(env_cfg.get("options", {}) or {})
     teams = int(options.get("n_teams", len(entries)))
     if teams != len(entries):

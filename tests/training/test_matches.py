@@ -179,6 +179,14 @@ def test_a_scripted_team_plays_a_checkpoint_in_the_rotation(tiny_checkpoints, tm
         run_tournament(["scripted", "scripted"], tmp_path / "y", env=env)
 
 
+def test_a_policy_trained_against_scripted_teams_plays_the_full_game(tiny_checkpoints, tmp_path):
+    checkpoint = tiny_checkpoints["vs_scripted"]  # 3 teams of 2, teams 1 and 2 scripted
+    rows = run_tournament([checkpoint, "scripted", "scripted"], tmp_path, episodes=2, max_steps=8)
+    assert len(rows) == 9  # three matches of three teams: the scripted teams are back in play
+    for team in range(3):
+        assert sum(r["policy"].startswith("cimorl_guided") for r in rows if r["team"] == team) == 1
+
+
 def test_cimorl_match_takes_scripted_entries_as_written(tmp_path, monkeypatch, capsys):
     from cimorl.apps.match import main, quote_options
 

@@ -9,3 +9,7 @@ max_steps: 250
 options:  # AttackDefendConfig fields
   n_teams: 4
   n_agents: 5
+  # the last scripted_teams teams are played by the scripted controller (AttackDefendHeuristic,
+  # its arguments overridden by script, e.g. {rush: 0.8}): train against fixed opponents
+  scripted_teams: 0
+  script: null
