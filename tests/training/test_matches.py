@@ -179,6 +179,7 @@ def test_a_scripted_team_plays_a_checkpoint_in_the_rotation(tiny_checkpoints, tm
         run_tournament(["scripted", "scripted"], tmp_path / "y", env=env)
 
 
+@pytest.mark.integration  # trains a TINY run of its own (~10 s)
 def test_a_policy_trained_against_scripted_teams_plays_the_full_game(tiny_checkpoints, tmp_path):
     checkpoint = tiny_checkpoints["vs_scripted"]  # 3 teams of 2, teams 1 and 2 scripted
     rows = run_tournament([checkpoint, "scripted", "scripted"], tmp_path, episodes=2, max_steps=8)
