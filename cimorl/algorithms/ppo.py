@@ -62,6 +62,10 @@ class PPOConfig(AlgorithmConfig):
     # guide_fraction of the run, then PPO alone: the policy starts from the expert)
     expert_schedule: str = "distil"
     guide_fraction: float = 0.5
+    # alpha* kept inside [alpha_min, alpha_max] whatever the schedule: alpha_max < 1 keeps the
+    # expert's share (and the guide's DAgger steps) for the whole run, alpha_min > 0 keeps PPO's
+    alpha_min: float = 0.0
+    alpha_max: float = 1.0
     normalize_advantage: bool = MISSING
     loss_critic_type: str = MISSING  # l2 | l1 | smooth_l1
     # Pareto archive
@@ -85,6 +89,13 @@ class PPOConfig(AlgorithmConfig):
         check_choice("algo.loss_critic_type", self.loss_critic_type, ("l2", "l1", "smooth_l1"))
         check_choice("algo.expert_schedule", self.expert_schedule, ("distil", "guide"))
         check_range("algo.guide_fraction", self.guide_fraction, 0.0, 1.0, low_open=True)
+        check_range("algo.alpha_min", self.alpha_min, 0.0, 1.0)
+        check_range("algo.alpha_max", self.alpha_max, 0.0, 1.0)
+        if self.alpha_min > self.alpha_max:
+            raise ConfigError(
+                f"algo.alpha_min ({self.alpha_min}) must not exceed algo.alpha_max "
+                f"({self.alpha_max}): alpha* is kept inside [alpha_min, alpha_max]"
+            )
         check_choice("algo.archive_source", self.archive_source, ("value", "value_target"))
         check_range("algo.archive_points", self.archive_points, 1)
         check_range("algo.archive_capacity", self.archive_capacity, 1)
@@ -317,11 +328,12 @@ class PPOAlgorithm(Algorithm):
             self.prepare(batch)
         if c.use_expert:  # alpha* of Eq. (12) (no expert: PPO alone, 1)
             last = max(1, self.total_iterations - 1)
+            if c.expert_schedule == "distil":  # 1 -> 0 over the run
+                alpha = max(0.0, 1.0 - self.iteration / last)
+            else:  # guide: 0 -> 1 over the first guide_fraction of the run
+                alpha = min(1.0, self.iteration / max(1.0, c.guide_fraction * last))
             for loss in self.losses.values():
-                if c.expert_schedule == "distil":  # 1 -> 0 over the run
-                    loss.anneal_alpha(self.iteration, last)
-                else:  # guide: 0 -> 1 over the first guide_fraction of the run
-                    loss.set_alpha(min(1.0, self.iteration / max(1.0, c.guide_fraction * last)))
+                loss.set_alpha(min(max(alpha, c.alpha_min), c.alpha_max))
         data = batch.reshape(-1)
         sums: dict[str, float] = {}
         count = 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _common import make_cfg
+from _common import make_cfg, tiered
 from test_ppo_family import build, collect
 
 from cimorl._utils import scenario_of
@@ -60,7 +60,7 @@ def test_an_env_without_pure_dynamics_is_refused():
         build("algo=cimorl_mppi", "env=pettingzoo", "env.num_envs=1")
 
 
-@pytest.mark.parametrize("name", sorted(KINDS))
+@pytest.mark.parametrize("name", tiered(sorted(KINDS), ("cimorl_mppi",)))
 def test_the_expert_cannot_be_switched_off_or_misconfigured(name):
     with pytest.raises(ConfigError, match="use_expert must be true"):
         build(f"algo={name}", "algo.use_expert=false")
@@ -143,6 +143,33 @@ def test_guided_training_starts_on_the_script_and_hands_over_to_ppo():
         alphas.append(float(algo.losses["agents"].alpha))
         assert (out["loss_expert"] > 0) == (alphas[-1] < 1)
     assert alphas == [0.0, 1.0, 1.0]
+
+
+def test_alpha_range_keeps_the_guide_and_its_dagger_steps_for_the_whole_run():
+    """``algo.alpha_max < 1``: the guide's share never falls below ``1 - alpha_max``, so the
+    expert term and the DAgger steps last the whole run; ``alpha_min`` bounds distil's decay."""
+    _, env, algo = build(
+        "algo=cimorl_guided",
+        "algo.guide_fraction=0.5",
+        "algo.alpha_max=0.75",
+        "algo.expert.imitation_steps=1",
+    )
+    alphas, rows = [], []
+    for _ in range(3):  # unbounded: 0, 1, 1 (test above)
+        rows.append(algo.update(collect(env, algo)))
+        alphas.append(float(algo.losses["agents"].alpha))
+    assert alphas == [0.0, 0.75, 0.75]
+    assert all(r["loss_expert"] > 0 and r["loss_imitation"] > 0 for r in rows)
+    _, env, algo = build(
+        "algo=cimorl_mppi", "algo.expert.samples=4", "algo.expert.horizon=1", "algo.alpha_min=0.25"
+    )
+    for _ in range(3):  # distil over 3 iterations, unbounded: 1, 0.5, 0
+        algo.update(collect(env, algo))
+    assert float(algo.losses["agents"].alpha) == 0.25
+    with pytest.raises(ConfigError, match=r"algo\.alpha_max"):
+        build("algo=cimorl_guided", "algo.alpha_max=1.5")
+    with pytest.raises(ConfigError, match="must not exceed"):
+        build("algo=cimorl_guided", "algo.alpha_min=0.8", "algo.alpha_max=0.5")
 
 
 def test_a_weight_aware_guide_reads_each_agents_weights():

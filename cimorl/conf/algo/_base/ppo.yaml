@@ -15,6 +15,10 @@ use_expert: false  # true: every batch must carry expert_loc / expert_scale
 # alpha* over the run: distil (Eq. (12), 1 -> 0) | guide (0 -> 1 over the first guide_fraction)
 expert_schedule: distil
 guide_fraction: 0.5
+# alpha* is kept inside [alpha_min, alpha_max]: alpha_max < 1 keeps the expert's share (and the
+# guide's DAgger steps) for the whole run; alpha_min > 0 keeps PPO's under distil
+alpha_min: 0.0
+alpha_max: 1.0
 normalize_advantage: true
 loss_critic_type: l2
 num_eval_weights: 500  # |w*|
