@@ -8,7 +8,7 @@ env=resource`` for the scenario's scripted controller (no checkpoint; ``env.opti
 point, in the normalised units: 0 is the random policy). The output dir gets ``metrics.json``,
 ``front.png``, ``critic_front.png``, ``normalised_returns.png``, ``trajectories.png`` and
 ``weights.png``
-(``docs/evaluation.md``); ``team_sizes=[5,10,20]`` also runs the policy with those agents per team
+(``docs/evaluation.md``; ``plots=false``: ``metrics.json`` only); ``team_sizes=[5,10,20]`` also runs the policy with those agents per team
 (``team_sizes.{json,csv,md,png}``, ``docs/attack_defend.md``).
 """
 
@@ -67,7 +67,7 @@ def _app(cfg: DictConfig) -> None:
         if cfg.device is not None:
             overrides["device"] = cfg.device
         ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
-        r = evaluate_checkpoint(cfg.checkpoint, out, ref_point=ref, **overrides)
+        r = evaluate_checkpoint(cfg.checkpoint, out, ref_point=ref, plots=cfg.plots, **overrides)
         scaling = None
         if cfg.team_sizes is not None:
             scaling = evaluate_team_sizes(
@@ -166,6 +166,7 @@ def _scripted(cfg: DictConfig, out: Path) -> dict[str, Any]:
         rho=float(d["rho"]),
         ref_point=ref,
         device=str(d["device"]),
+        plots=cfg.plots,
     )
 
 

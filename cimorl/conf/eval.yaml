@@ -17,6 +17,7 @@ actions: null        # mean | sample (seeded draws); null: the run's experiment.
 device: null         # null: the run's experiment.device
 ref_point: null      # [K] hypervolume reference, normalised units; null: the run's (0: the random policy)
 team_sizes: null     # e.g. [5,10,20]: also run the policy with these agents per team (team_sizes.*)
+plots: true          # false: metrics.json only (the figures are most of a small evaluation's time)
 
 hydra:
   run:

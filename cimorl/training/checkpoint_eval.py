@@ -118,6 +118,7 @@ def evaluate_checkpoint(
     out_dir: Path | str,
     *,
     ref_point: list[float] | None = None,
+    plots: bool = True,
     **overrides: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; write ``metrics.json`` and the plots of :data:`FILES` to ``out_dir``.
@@ -138,6 +139,8 @@ def evaluate_checkpoint(
         out_dir: output dir (created).
         ref_point: ``[K]`` hypervolume reference point in normalised units (default 0: the
             random policy).
+        plots: ``False`` writes ``metrics.json`` only (every ``files`` entry ``None``): the
+            figures are most of a small evaluation's time.
         **overrides: ``experiment.*`` fields of the run's config (:data:`OVERRIDABLE`), e.g.
             ``eval_weights=64``, ``eval_seed=3``, ``eval_episodes=4``, ``device="cpu"``.
 
@@ -239,16 +242,22 @@ def evaluate_checkpoint(
         num_objectives=algorithm.num_objectives,
         title=f"{cfg.algo.name} on {cfg.env.name}",
         out=out,
+        plots=plots,
     )
     weights = evaluator.weights.cpu().numpy()
     returns = np.asarray(ev["returns"])  # [W, K]
     names = objective_names(make_env(1, x.eval_seed), returns.shape[1])
     title = f"{cfg.algo.name} on {cfg.env.name}"
     fronts = {"rollouts, w fixed per w*": bounds.normalise(front_from_returns(returns))}
-    files["front"] = plot_front(
-        fronts, out / FILES["front"], objective_names=names, title=f"{title}: normalised returns"
-    )
-    if "critic_front" in ev:
+    files.update(front=None, critic_front=None, normalised_returns=None)
+    if plots:
+        files["front"] = plot_front(
+            fronts,
+            out / FILES["front"],
+            objective_names=names,
+            title=f"{title}: normalised returns",
+        )
+    if plots and "critic_front" in ev:
         discounted = {
             "rollouts, discounted": bounds.normalise(
                 front_from_returns(np.asarray(ev["returns_discounted"])), discounted=True
@@ -263,13 +272,14 @@ def evaluate_checkpoint(
             objective_names=names,
             title=f"{title}: discounted (γ={bounds.gamma}), normalised",
         )
-    files["normalised_returns"] = plot_normalised_returns(
-        {cfg.algo.name: returns},
-        out / FILES["normalised_returns"],
-        names,
-        bounds=bounds.pair(),
-        title=title,
-    )
+    if plots:
+        files["normalised_returns"] = plot_normalised_returns(
+            {cfg.algo.name: returns},
+            out / FILES["normalised_returns"],
+            names,
+            bounds=bounds.pair(),
+            title=title,
+        )
     result = {
         "checkpoint": str(path.resolve()),
         "algo": cfg.algo.name,
@@ -319,11 +329,13 @@ def _episode_plots(
     num_objectives: int,
     title: str,
     out: Path,
+    plots: bool = True,
 ) -> tuple[dict[str, Any], dict[str, Path | None]]:
     """One deterministic episode of the acting policy: ``trajectories.png`` and ``weights.png``.
 
     ``weights.png`` is drawn where the episode carries weights (``concentration`` of a weight
     predictor, else ``weights``); a policy with none (a scripted controller) gets ``None``.
+    With ``plots=False`` the episode is summarised and nothing is drawn.
     """
     from cimorl.plots import plot_trajectories, plot_weight_trajectories
 
@@ -350,13 +362,14 @@ def _episode_plots(
             teams = torch.cat(
                 [torch.full((td[g, key].shape[-2],), i) for i, g in enumerate(groups)]
             )
-        files["weights"] = plot_weight_trajectories(
-            torch.cat([td[g, key] for g in groups], -2),
-            out / FILES["weights"],
-            names,
-            groups=teams,
-            group_name="team",
-        )
+        if plots:
+            files["weights"] = plot_weight_trajectories(
+                torch.cat([td[g, key] for g in groups], -2),
+                out / FILES["weights"],
+                names,
+                groups=teams,
+                group_name="team",
+            )
     else:
         episode["weights_source"] = "none: the policy acts without objective weights"
     files["trajectories"] = None
@@ -366,13 +379,14 @@ def _episode_plots(
         teams = (
             torch.arange(pos.shape[1]).repeat_interleave(pos.shape[2]) if pos.ndim == 4 else None
         )
-        files["trajectories"] = plot_trajectories(
-            pos.reshape(pos.shape[0], -1, pos.shape[-1]),
-            out / FILES["trajectories"],
-            _plot_regions(base, state[0]),
-            groups=teams,
-            title=f"{title}: one episode (seed {seed})",
-        )
+        if plots:
+            files["trajectories"] = plot_trajectories(
+                pos.reshape(pos.shape[0], -1, pos.shape[-1]),
+                out / FILES["trajectories"],
+                _plot_regions(base, state[0]),
+                groups=teams,
+                title=f"{title}: one episode (seed {seed})",
+            )
     else:
         episode["trajectories"] = "skipped: the env has no state with agent positions"
     env.close()
@@ -392,6 +406,7 @@ def evaluate_scripted(
     rho: float = 0.01,
     ref_point: list[float] | None = None,
     device: str = "cpu",
+    plots: bool = True,
 ) -> dict[str, Any]:
     """Evaluate the scripted controller of ``env``'s scenario; write ``metrics.json`` and plots.
 
@@ -409,6 +424,7 @@ def evaluate_scripted(
         eval_weights, episodes, seed: the evaluation weights, starts per weight, env seed.
         weights_seed, num_eval_weights: how ``w*`` is drawn (a run's ``experiment.weights_seed``
             and ``algo.num_eval_weights``).
+        plots: ``False`` writes ``metrics.json`` only (as :func:`evaluate_checkpoint`).
         gamma, rho: the discount of the discounted returns, the utility's augmentation.
         ref_point: ``[K]`` hypervolume reference in normalised units (default 0: random).
         device: where the env runs.
@@ -473,27 +489,26 @@ def evaluate_scripted(
         num_objectives=k,
         title=title,
         out=out,
+        plots=plots,
     )
     returns = np.asarray(ev["returns"])  # [W, K], every row the same
     names = objective_names(probe, k)
-    files["front"] = plot_front(
-        {
-            "scripted controller (one point: it ignores w)": bounds.normalise(
-                front_from_returns(returns)
-            )
-        },
-        out / FILES["front"],
-        objective_names=names,
-        title=f"{title}: normalised returns",
-    )
-    files["critic_front"] = None  # no critic
-    files["normalised_returns"] = plot_normalised_returns(
-        {"scripted": returns},
-        out / FILES["normalised_returns"],
-        names,
-        bounds=bounds.pair(),
-        title=title,
-    )
+    files.update(front=None, critic_front=None, normalised_returns=None)  # no critic front
+    if plots:
+        point = bounds.normalise(front_from_returns(returns))
+        files["front"] = plot_front(
+            {"scripted controller (one point: it ignores w)": point},
+            out / FILES["front"],
+            objective_names=names,
+            title=f"{title}: normalised returns",
+        )
+        files["normalised_returns"] = plot_normalised_returns(
+            {"scripted": returns},
+            out / FILES["normalised_returns"],
+            names,
+            bounds=bounds.pair(),
+            title=title,
+        )
     result = {
         "policy": "scripted",
         "algo": "scripted",

@@ -115,6 +115,7 @@ class EvalConfig:
     device: str | None = MISSING  # null: the run's experiment.device
     ref_point: list[float] | None = MISSING  # [K], normalised units; null: the run's
     team_sizes: list[int] | None = MISSING  # also evaluate with these agents per team (scaling)
+    plots: bool = MISSING  # false: metrics.json only
 
 
 @dataclass

@@ -20,6 +20,8 @@ from cimorl.training import FILES, evaluate_checkpoint
 
 RUNS = {k: TINY_RUNS[k] for k in ("cimorl", "momappo", "momix")}  # both scenarios, K = 4 and 2
 EVAL = {"cimorl": {}, "momappo": {"eval_weights": 3, "eval_seed": 7}, "momix": {}}
+#: the figures of each run (momix: plots=False, metrics.json alone; momappo draws attack-defend's)
+PLOTS = {"cimorl": True, "momappo": True, "momix": False}
 METRICS = ("hypervolume", "expected_utility", "sparsity", "spacing", "diversity")
 
 
@@ -35,9 +37,14 @@ def finite(values) -> bool:
 
 @pytest.mark.parametrize("algo", tiered(list(RUNS), ["cimorl", "momix"]))
 def test_evaluate_checkpoint_writes_metrics_and_plots(algo, checkpoints, tmp_path):
-    result = evaluate_checkpoint(checkpoints[algo], tmp_path, **EVAL[algo])
-    for name in FILES.values():
-        assert (tmp_path / name).stat().st_size > 0, name
+    result = evaluate_checkpoint(checkpoints[algo], tmp_path, plots=PLOTS[algo], **EVAL[algo])
+    if PLOTS[algo]:
+        for name in FILES.values():
+            assert (tmp_path / name).stat().st_size > 0, name
+    else:  # metrics.json alone, every figure None
+        assert sorted(p.name for p in tmp_path.iterdir()) == [FILES["metrics"]]
+        figures = {k: v for k, v in result["files"].items() if k != "metrics"}
+        assert set(figures) == set(FILES) - {"metrics"} and set(figures.values()) == {None}
     assert json.loads((tmp_path / FILES["metrics"]).read_text()) == result
     k, w = len(result["objectives"]), EVAL[algo].get("eval_weights", 4)
     assert k == (4 if algo == "cimorl" else 2)
@@ -74,8 +81,10 @@ def test_evaluate_checkpoint_writes_metrics_and_plots(algo, checkpoints, tmp_pat
 
 
 def test_the_reference_point_is_in_normalised_units_and_recorded(checkpoints, tmp_path):
-    low = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "a", ref_point=[-0.5] * 2)
-    high = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "b")
+    low = evaluate_checkpoint(
+        checkpoints["momappo"], tmp_path / "a", ref_point=[-0.5] * 2, plots=False
+    )
+    high = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "b", plots=False)
     for part in ("rollouts", "critic"):
         assert low[part]["ref_point"] == [-0.5, -0.5] and high[part]["ref_point"] == [0.0, 0.0]
         # a lower reference point (half the random policy's gap) adds volume
@@ -243,7 +252,9 @@ def test_the_scripted_controller_is_evaluated_without_a_checkpoint(tmp_path):
     assert r["rollouts"]["expected_utility"] == pytest.approx(
         r["rollouts"]["expected_utility_conditioned"]
     )
-    other = evaluate_scripted(SMALL_RESOURCE, tmp_path / "b", eval_weights=3, episodes=3, seed=5)
+    other = evaluate_scripted(
+        SMALL_RESOURCE, tmp_path / "b", eval_weights=3, episodes=3, seed=5, plots=False
+    )
     assert other["bounds"]["low"] != r["bounds"]["low"]  # other starts, other random level
 
 
@@ -253,6 +264,7 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
         "policy=scripted",
         *("env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"),
         *("env.max_steps=8", "eval_weights=2", "episodes=2", f"out={tmp_path / 'ad'}"),
+        "plots=false",  # the console option reaches evaluate_scripted
     ]
     monkeypatch.setattr(sys, "argv", ["cimorl-eval", *argv, *quiet])
     main()
@@ -261,6 +273,8 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
     assert "2 weights x 2 starts" in text and "front is one point" in text
     result = json.loads((tmp_path / "ad" / FILES["metrics"]).read_text())
     assert np.asarray(result["returns"]).shape == (2, 2) and result["episode"]["steps"] == 8
+    assert not list((tmp_path / "ad").glob("*.png"))
+    assert {v for k, v in result["files"].items() if k != "metrics"} == {None}
     # a scenario without a scripted controller, a checkpoint run given an env: one clear error
     for args, message in (
         (["policy=scripted", "env=pettingzoo", "env.max_steps=4"], "has no scripted controller"),
@@ -278,8 +292,10 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
 
 
 def test_other_starts_of_a_checkpoint_get_bounds_measured_on_them(checkpoints, tmp_path):
-    run = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "a")
-    other = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "b", eval_episodes=3)
+    run = evaluate_checkpoint(checkpoints["momappo"], tmp_path / "a", plots=False)
+    other = evaluate_checkpoint(
+        checkpoints["momappo"], tmp_path / "b", eval_episodes=3, plots=False
+    )
     assert run["bounds_source"].startswith("the run's") and run["eval_episodes"] == 2
     assert other["bounds_source"].startswith("measured") and other["eval_episodes"] == 3
     assert other["bounds"]["low"] != run["bounds"]["low"]

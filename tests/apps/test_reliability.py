@@ -23,7 +23,7 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
-from _common import TINY, make_cfg
+from _common import TINY, make_cfg, tiered
 from omegaconf import OmegaConf
 
 from cimorl.apps import evaluate as eval_app
@@ -183,7 +183,8 @@ FOREIGN = {
 }
 
 
-@pytest.mark.parametrize("which", sorted(FOREIGN))
+#: one corrupt file and one foreign run in the default tier, the others in integration's
+@pytest.mark.parametrize("which", tiered(sorted(FOREIGN), ("truncated", "other algorithm")))
 def test_corrupt_or_foreign_checkpoints_are_one_paragraph(
     which, run, tmp_path, monkeypatch, caplog
 ):

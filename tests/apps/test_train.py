@@ -217,11 +217,12 @@ def test_the_final_evaluation_compares_initial_and_final_policies_on_its_own_sta
         summary["vs_scripted"]["scripted_normalised"], expected.scripted_normalised()
     )
     # cimorl-eval of the checkpoint reproduces the final evaluation on its starts and bounds
-    again = evaluate_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "eval")
+    again = evaluate_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "eval", plots=False)
     assert again["eval_episodes"] == 3 and again["bounds_source"].startswith("the run's")
     assert again["returns"] == final["returns"] and again["bounds"] == summary["bounds"]
 
 
+@pytest.mark.integration  # trains a run, then refuses a second one
 def test_a_resume_on_other_final_starts_is_refused(tmp_path):
     small = ["env.options.n_agents=3", "env.options.n_consumers=2"]
     stopped = train(
@@ -234,6 +235,7 @@ def test_a_resume_on_other_final_starts_is_refused(tmp_path):
         Experiment(make_cfg("experiment.final_eval_episodes=4", resume, *small), tmp_path / "b")
 
 
+@pytest.mark.integration  # trains a run, then refuses a second one
 def test_checkpoint_from_another_config_is_refused(tmp_path):
     train(make_cfg(), tmp_path / "a")
     cfg = make_cfg("model.features=8", f"experiment.resume={tmp_path / 'a' / 'checkpoint.pt'}")
@@ -510,6 +512,6 @@ def test_a_pettingzoo_env_that_ends_its_own_episodes_trains_and_evaluates(tmp_pa
     )
     summary = train(cfg, tmp_path / "run")
     assert summary["frames"] == 40 and math.isfinite(summary["final"]["expected_utility"])
-    result = evaluate_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "eval")
+    result = evaluate_checkpoint(tmp_path / "run" / "checkpoint.pt", tmp_path / "eval", plots=False)
     assert np.isfinite(np.asarray(result["returns"])).all()
     assert result["critic"] is None  # no privileged state: no shared start for the critic front
