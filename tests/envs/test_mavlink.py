@@ -152,16 +152,22 @@ def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_l
     assert overruns <= 5, f"{overruns} overruns: the machine is too busy for a 20 Hz check"
     sim = ResourceAssignmentEnv(num_envs=1, **OPTIONS)
     out = sim.reset(TensorDict({"state": start.unsqueeze(0)}, [1]))
-    errors, sim_rewards = [], []
+    errors, sim_rewards, kept = [], [], []
     for action, real in zip(actions, flown, strict=True):
         out = sim.step(out.set(("agents", "action"), action.unsqueeze(0)))["next"]
+        if bool(real["overrun"]):
+            # a missed tick: the vehicles flew that setpoint for longer than one step, so the
+            # simulated flight goes on from where they were measured, and that step is not scored
+            out = sim.reset(TensorDict({"state": real["state"].unsqueeze(0)}, [1]))
+            continue
         errors.append((out["state", "pos"][0] - real["state", "pos"]).norm(dim=-1).max())
         sim_rewards.append(out["agents", "reward"][0])
+        kept.append(real["agents", "reward"])
     errors = torch.stack(errors)
     # the tolerance docs/mavlink.md states: 100 Hz vehicle physics vs the 20 Hz scenario step,
     # and telemetry up to one 50 Hz period old
     assert errors.max() < 0.15 and errors.mean() < 0.05, (errors.max(), errors.mean())
-    real = torch.stack([r["agents", "reward"] for r in flown]).mean(1)  # [T, K] team means
+    real = torch.stack(kept).mean(1)  # [T', K] team means on the scored steps
     simulated = torch.stack(sim_rewards).mean(1)
     # events (deliveries, collisions) are discrete: measured, they often move by a step, and one
     # at the edge of a disc can happen in one run only; so returns agree within 10 % (+0.05)
