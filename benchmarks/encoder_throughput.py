@@ -12,7 +12,9 @@ random env steps, it measures:
 * the forward time of one no-grad call on one env (what acting costs per encoder call);
 * the FLOPs per sample (``torch.utils.flop_counter``: matrix products only) and the parameters;
 
-and prints the ratio lean / deepsets of each. One CIMORL update runs two encoders (actor and
+and prints the ratio lean / deepsets of each. A third column, ``entrywise``, is the DeepSets
+encoder with every set evaluated element by element (``DeepSet.dedupe`` off: the computation
+before scalar sets went through their distinct values), and ``deep/entry`` what that saves. One CIMORL update runs two encoders (actor and
 critic), so these ratios bound what the choice changes in ``benchmarks/train_throughput.py``
 (``model.encoder=lean`` as an override).
 """
@@ -30,7 +32,7 @@ from tensordict.nn import TensorDictModule
 from torch.utils.flop_counter import FlopCounterMode
 
 from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
-from cimorl.modules import ENCODER_KINDS, encoder_class
+from cimorl.modules import ENCODER_KINDS, DeepSet, encoder_class
 
 SCENARIOS = {
     "resource": (ResourceAssignmentEnv, "agents"),
@@ -65,6 +67,18 @@ def _observations(scenario: str, num_envs: int):
     return env, group, td
 
 
+#: the encoders measured: each ``model.encoder``, and DeepSets with its sets entry by entry
+VARIANTS = (*ENCODER_KINDS, "entrywise")
+
+
+def _entrywise(module: TensorDictModule) -> TensorDictModule:
+    """``module`` with every :class:`DeepSet` evaluated element by element (same parameters)."""
+    for m in module.modules():
+        if isinstance(m, DeepSet):
+            m.dedupe = False
+    return module
+
+
 def _forward_backward(module: TensorDictModule, obs: TensorDict, group: str) -> Callable[[], None]:
     """One forward + backward of ``module`` on ``obs``."""
 
@@ -89,13 +103,16 @@ def _act(module: TensorDictModule, obs: TensorDict) -> Callable[[], None]:
 
 def measure(scenario: str, samples: list[int], repeats: int) -> dict[str, dict[str, float]]:
     """Per ``model.encoder``: times (s per sample; acting s per call), FLOPs per sample, parameters."""
-    rows: dict[str, dict[str, float]] = {kind: {} for kind in ENCODER_KINDS}
+    rows: dict[str, dict[str, float]] = {kind: {} for kind in VARIANTS}
     for num_envs in [*samples, 1]:
         env, group, td = _observations(scenario, num_envs)
         modules = {}
         for kind in ENCODER_KINDS:
             torch.manual_seed(0)
             modules[kind] = encoder_class(env, kind).for_env(env, group).as_module(group)
+        torch.manual_seed(0)
+        deep = encoder_class(env, "deepsets").for_env(env, group).as_module(group)
+        modules["entrywise"] = _entrywise(deep)
         obs = td.select(*modules["deepsets"].in_keys)
         if num_envs == 1:
             best = _best({k: _act(m, obs) for k, m in modules.items()}, 5 * repeats)
@@ -132,12 +149,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]
         rows = measure(scenario, args.samples, args.repeats)
         results[scenario] = rows
         print(f"\n## {scenario}")
-        print(f"{'':28s}" + "".join(f"{k:>12s}" for k in (*ENCODER_KINDS, "lean/deep")))
+        print(f"{'':28s}" + "".join(f"{k:>12s}" for k in (*VARIANTS, "lean/deep", "deep/entry")))
         for name in rows["deepsets"]:
-            deep, lean = rows["deepsets"][name], rows["lean"][name]
+            deep, lean, entry = (rows[k][name] for k in VARIANTS)
             scale, unit = (1e6, "us") if name.startswith(("fwd", "act")) else (1.0, "")
             label = f"{name} {unit}".strip()
-            print(f"{label:28s}{deep * scale:12.1f}{lean * scale:12.1f}{lean / deep:12.3f}")
+            values = "".join(f"{v * scale:12.1f}" for v in (deep, lean, entry))
+            print(f"{label:28s}{values}{lean / deep:12.3f}{deep / entry:12.3f}")
     return results
 
 

@@ -26,6 +26,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
+from torch._C._functorch import is_batchedtensor
 from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
@@ -79,13 +80,25 @@ def normalise_embedding(raw: torch.Tensor, kind: Normalisation = "minmax") -> to
 class DeepSet(nn.Module):
     """``Φ = φ2(Σ_j m_j φ1(x_j))`` over a masked set ``x`` [..., M, D], ``mask`` [..., M] -> [..., F].
 
+    Sets of scalars (``D = 1``, the resource scenario's per-type entries) usually hold few
+    distinct values (supply and demand are counts): with ``dedupe`` (default) φ1 runs once per
+    distinct value and φ2 once per distinct set, and the results are gathered back, the same
+    function to float rounding (the sum runs over each set's sorted entries) at a fraction of
+    the FLOPs; for small inputs, when more than a quarter of the values are distinct, or under
+    ``torch.vmap``, it computes directly.
+
     Args:
         in_features: D, the size of one set element.
         out_features: F.
         hidden: hidden sizes of φ1 and φ2.
         readout: with ``False`` there is no φ2 (``Φ = Σ_j m_j φ1(x_j)``): when the next layer
             is linear, a linear-ended φ2 only adds FLOPs (the lean encoders).
+        dedupe: evaluate a scalar set's φ1 and φ2 on its distinct values and sets only.
     """
+
+    #: fewer set entries than this are computed directly: the three ``torch.unique`` calls cost
+    #: more than they save below ~250 entries (measured: 4 envs of the resource scenario, 240)
+    dedupe_min_entries: int = 256
 
     def __init__(
         self,
@@ -93,18 +106,58 @@ class DeepSet(nn.Module):
         out_features: int = 32,
         hidden: Sequence[int] = (32, 32),
         readout: bool = True,
+        dedupe: bool = True,
     ):
         super().__init__()
         self.out_features = out_features
+        self.dedupe = dedupe
         self.phi1 = mlp(in_features, out_features, hidden, out_activation=True)
         # an empty Sequential is the identity
         self.phi2 = mlp(out_features, out_features, hidden) if readout else nn.Sequential()
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        # torch.unique has no vmap rule (TorchRL's estimators vmap a critic over root and next)
+        if (
+            self.dedupe
+            and x.shape[-1] == 1
+            and x.shape[-2] > 0
+            and x.numel() >= self.dedupe_min_entries
+            and not is_batchedtensor(x)
+        ):
+            out = self._distinct(x.squeeze(-1), mask)
+            if out is not None:
+                return out
         h = self.phi1(x)  # [..., M, F]
         if mask is not None:
             h = torch.where(mask.unsqueeze(-1), h, torch.zeros((), dtype=h.dtype, device=h.device))
         return self.phi2(h.sum(-2))
+
+    def _distinct(self, values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor | None:
+        """Φ of scalar sets ``values`` [..., M] through their distinct values and sets, or None."""
+        size = values.shape[-1]
+        rows = values.reshape(-1, size)  # [R, M]
+        distinct, index = torch.unique(rows, return_inverse=True)  # [U], [R, M]
+        if 4 * distinct.numel() > rows.numel():
+            return None  # mostly distinct values: deduplicating costs more than it saves
+        h = self.phi1(distinct.unsqueeze(-1))  # [U, F]
+        if mask is not None:
+            # a masked entry points at an extra zero row: it adds nothing to its set's sum
+            h = torch.cat([h, h.new_zeros(1, h.shape[-1])])
+            index = torch.where(mask.reshape(rows.shape), index, distinct.numel())
+        code = index.sort(-1).values  # [R, M]: a set's entries in one canonical order
+        base = h.shape[0]
+        renumber = base**size >= 2**62  # mixed-radix keys would overflow int64
+        key = code[:, 0]
+        for j in range(1, size):  # set positions (M, a handful), not samples
+            if renumber:  # keep the keys below R * base
+                key = torch.unique(key, return_inverse=True)[1]
+            key = key * base + code[:, j]
+        sets, which = torch.unique(key, return_inverse=True)  # [S], [R]
+        first = which.new_full(sets.shape, rows.shape[0]).scatter_reduce_(
+            0, which, torch.arange(rows.shape[0], device=which.device), "amin"
+        )  # [S]: one row holding each distinct set
+        pooled = self.phi2(h[code[first]].sum(-2))  # [S, F]
+        return pooled[which].reshape(*values.shape[:-1], pooled.shape[-1])
 
 
 class ObjectiveHead(nn.Module):

@@ -1,4 +1,4 @@
-"""The training speed-ups change nothing beyond float rounding: GAE's critic pass, compile."""
+"""The training speed-ups change nothing beyond float rounding: GAE's critic pass, scalar sets, compile."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from torchrl.envs import Compose, TransformedEnv
 from cimorl.algorithms import MOMIX, Algorithm, build_algorithm
 from cimorl.algorithms.ppo import CompiledLoss
 from cimorl.errors import ConfigError
+from cimorl.modules import DeepSet
 from cimorl.objectives.ppo import MultiObjectivePPOLoss
 from cimorl.objectives.value import shared_critic_values
 from cimorl.training import make_env_factory
@@ -77,8 +78,30 @@ def _train(shared: bool, overrides: list[str], monkeypatch) -> tuple[list, list,
 def test_two_iterations_match_the_critic_evaluated_on_every_next_observation(
     overrides, monkeypatch
 ):
-    ref_rows, initial, ref_params, ref_gae = _train(False, overrides, monkeypatch)
-    rows, _, params, gae = _train(True, overrides, monkeypatch)
+    reference = _train(False, overrides, monkeypatch)
+    _assert_same_runs(_train(True, overrides, monkeypatch), reference)
+
+
+def test_two_iterations_match_the_resource_sets_encoded_entry_by_entry(monkeypatch):
+    used = []
+    distinct = DeepSet._distinct
+
+    def counted(self, values, mask):
+        out = distinct(self, values, mask)
+        used.append(out is not None)
+        return out
+
+    monkeypatch.setattr(DeepSet, "_distinct", counted)
+    deduplicated = _train(True, ["algo=cimorl"], monkeypatch)
+    assert used and all(used)  # every resource-set call took the distinct-values path
+    monkeypatch.setattr(DeepSet, "_distinct", lambda self, values, mask: None)
+    _assert_same_runs(deduplicated, _train(True, ["algo=cimorl"], monkeypatch))
+
+
+def _assert_same_runs(run: tuple, reference: tuple) -> None:
+    """Two seeded runs of :func:`_train` agree: logged rows, GAE outputs, parameters."""
+    rows, _, params, gae = run
+    ref_rows, initial, ref_params, ref_gae = reference
     assert len(rows) == len(ref_rows) == 2
     for row, ref in zip(rows, ref_rows, strict=True):
         assert row.keys() == ref.keys()

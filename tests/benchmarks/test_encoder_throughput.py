@@ -1,4 +1,4 @@
-"""The encoder benchmark measures both encoders of both scenarios and the lean one is the smaller."""
+"""The encoder benchmark measures both encoders of both scenarios; the lean one and deduplicated sets are the smaller."""
 
 from __future__ import annotations
 
@@ -18,16 +18,21 @@ def test_encoder_throughput_reports_both_encoders_per_scenario(capsys):
     spec.loader.exec_module(module)
     threads = torch.get_num_threads()
     try:
-        results = module.main(["--samples", "2", "3", "--repeats", "1", "--threads", "1"])
+        results = module.main(["--samples", "5", "6", "--repeats", "1", "--threads", "1"])
     finally:
         torch.set_num_threads(threads)
     assert set(results) == {"resource", "attack_defend"}
     for rows in results.values():
-        assert set(rows) == {"deepsets", "lean"}
+        assert set(rows) == {"deepsets", "lean", "entrywise"}
         for row in rows.values():
-            assert set(row) == {"fwd_bwd_2", "fwd_bwd_3", "flops_fwd_bwd", "params", "act_1"}
+            assert set(row) == {"fwd_bwd_5", "fwd_bwd_6", "flops_fwd_bwd", "params", "act_1"}
             assert all(v > 0 for v in row.values())
         # counted, not timed: the lean encoder does fewer matrix FLOPs with fewer parameters
         assert rows["lean"]["flops_fwd_bwd"] < rows["deepsets"]["flops_fwd_bwd"] / 4
         assert rows["lean"]["params"] < rows["deepsets"]["params"] / 4
-    assert "lean/deep" in capsys.readouterr().out
+    # the resource sets' distinct values save FLOPs (5 envs: 300 entries, above the threshold);
+    # the attacker-defender has no scalar sets
+    resource, attack = results["resource"], results["attack_defend"]
+    assert resource["deepsets"]["flops_fwd_bwd"] < 0.8 * resource["entrywise"]["flops_fwd_bwd"]
+    assert attack["deepsets"]["flops_fwd_bwd"] == attack["entrywise"]["flops_fwd_bwd"]
+    assert "deep/entry" in capsys.readouterr().out

@@ -39,6 +39,57 @@ def test_deepset_ignores_masked_entries_and_order():
         assert torch.isfinite(empty).all() and torch.allclose(empty, empty[:1].expand(4, -1))
 
 
+def _direct(phi: DeepSet, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """The same DeepSet evaluated element by element (no deduplication)."""
+    phi.dedupe = False
+    try:
+        return phi(x, mask)
+    finally:
+        phi.dedupe = True
+
+
+@pytest.mark.parametrize("readout", [True, False], ids=["phi2", "no-phi2"])
+@pytest.mark.parametrize("masked", [False, True], ids=["all", "masked"])
+def test_scalar_sets_through_their_distinct_values_are_the_same_function(readout, masked):
+    torch.manual_seed(0)
+    phi = DeepSet(1, 8, hidden=(16,), readout=readout)
+    x = torch.randint(0, 5, (40, 6, 3, 1)).float() / 4  # 5 distinct values, repeated sets
+    mask = torch.rand(40, 6, 3) > 0.3 if masked else None
+    n_rows = []
+    phi.phi1.register_forward_hook(lambda m, args, out: n_rows.append(args[0].shape[0]))
+    out = phi(x, mask)
+    assert n_rows == [5]  # φ1 ran on the distinct values only
+    torch.testing.assert_close(out, _direct(phi, x, mask), rtol=0, atol=1e-6)
+    # the gradients of φ1 and φ2's parameters are those of the direct computation
+    grads = torch.autograd.grad(out.square().sum(), list(phi.parameters()))
+    ref = torch.autograd.grad(_direct(phi, x, mask).square().sum(), list(phi.parameters()))
+    for g, r in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-5, atol=1e-5)
+    # exactly invariant to the order of a set's entries, and masked entries do not count
+    perm = torch.randperm(3)
+    assert torch.equal(phi(x[:, :, perm], None if mask is None else mask[:, :, perm]), out)
+    if masked:
+        assert torch.equal(phi(torch.where(mask.unsqueeze(-1), x, 7.0), mask), out)
+
+
+def test_mostly_distinct_or_huge_scalar_sets_are_still_exact():
+    torch.manual_seed(0)
+    phi = DeepSet(1, 4, hidden=(8,))
+    continuous = torch.randn(30, 3, 1)  # every value distinct: computed directly
+    assert torch.equal(phi(continuous), _direct(phi, continuous, None))
+    # 300 distinct values over sets of 8: mixed-radix keys would pass 2^62 and are renumbered
+    big = torch.randint(0, 300, (2000, 8, 1)).float()
+    torch.testing.assert_close(phi(big), _direct(phi, big, None), rtol=0, atol=1e-5)
+    # few entries, none, and under vmap (no rule for torch.unique): the direct computation
+    small = torch.randint(0, 3, (4, 6, 3, 1)).float()
+    assert small.numel() < phi.dedupe_min_entries
+    assert torch.equal(phi(small), _direct(phi, small, None))
+    phi.dedupe_min_entries = 0
+    assert phi(torch.zeros(5, 0, 1)).shape == (5, 4)
+    x = small
+    torch.testing.assert_close(torch.vmap(phi)(x), _direct(phi, x, None), rtol=0, atol=1e-6)
+
+
 def test_minmax_embedding_in_unit_interval_and_flat_when_equal():
     raw = torch.tensor([[1.0, 3.0, 2.0], [5.0, 5.0, 5.0]])
     xi = normalise_embedding(raw)
