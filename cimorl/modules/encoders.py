@@ -30,6 +30,8 @@ from torch._C._functorch import is_batchedtensor
 from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
+from cimorl.modules.activations import Tanh
+
 __all__ = [
     "AttackDefendEncoder",
     "DeepSet",
@@ -49,10 +51,13 @@ def mlp(
     in_features: int,
     out_features: int,
     hidden: Sequence[int] = (32, 32),
-    activation: type[nn.Module] = nn.Tanh,
+    activation: type[nn.Module] = Tanh,
     out_activation: bool = False,
 ) -> nn.Sequential:
-    """Linear layers with ``activation`` between them (and after the last if ``out_activation``)."""
+    """Linear layers with ``activation`` between them (and after the last if ``out_activation``).
+
+    The default activation is ``tanh`` (the paper's), computed by :class:`~cimorl.modules.activations.Tanh`.
+    """
     sizes = [in_features, *hidden, out_features]
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(itertools.pairwise(sizes)):

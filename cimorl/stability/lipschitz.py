@@ -21,6 +21,7 @@ from cimorl.modules import (
     ResourceEncoder,
     WeightConditionedHead,
 )
+from cimorl.modules.activations import Tanh
 from cimorl.modules.encoders import DeepSet, ObjectiveHead
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
 # Lipschitz constants of the element-wise activations the encoders and heads may use
 _ACTIVATIONS: dict[type[nn.Module], float] = {
     nn.Tanh: 1.0,
+    Tanh: 1.0,  # tanh through sigmoid (cimorl.modules.activations): the same function
     nn.ReLU: 1.0,
     nn.Sigmoid: 0.25,
     nn.Identity: 1.0,
