@@ -47,8 +47,13 @@ class _TanhFunction(torch.autograd.Function):
 
 
 def tanh(x: torch.Tensor) -> torch.Tensor:
-    """``tanh(x)`` to float rounding, the fast way where it pays (large CPU float32 inputs)."""
-    if x.numel() < _MIN_ELEMENTS or x.device.type != "cpu" or x.dtype != torch.float32:
+    """``tanh(x)`` to float rounding, the fast way where it pays (large CPU float32 inputs, eager)."""
+    if (
+        x.numel() < _MIN_ELEMENTS
+        or x.device.type != "cpu"
+        or x.dtype != torch.float32
+        or torch.compiler.is_compiling()  # inductor generates and fuses its own tanh
+    ):
         return torch.tanh(x)
     if torch.is_grad_enabled() and x.requires_grad:
         return _TanhFunction.apply(x)

@@ -89,8 +89,8 @@ class DeepSet(nn.Module):
     distinct values (supply and demand are counts): with ``dedupe`` (default) φ1 runs once per
     distinct value and φ2 once per distinct set, and the results are gathered back, the same
     function to float rounding (the sum runs over each set's sorted entries) at a fraction of
-    the FLOPs; for small inputs, when more than a quarter of the values are distinct, or under
-    ``torch.vmap``, it computes directly.
+    the FLOPs; for small inputs, when more than a quarter of the values are distinct, and under
+    ``torch.vmap`` or ``torch.compile``, it computes directly.
 
     Args:
         in_features: D, the size of one set element.
@@ -122,12 +122,14 @@ class DeepSet(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # torch.unique has no vmap rule (TorchRL's estimators vmap a critic over root and next)
+        # and its data-dependent sizes break a torch.compile graph: both take the direct path
         if (
             self.dedupe
             and x.shape[-1] == 1
             and x.shape[-2] > 0
             and x.numel() >= self.dedupe_min_entries
             and not is_batchedtensor(x)
+            and not torch.compiler.is_compiling()
         ):
             out = self._distinct(x.squeeze(-1), mask)
             if out is not None:

@@ -42,3 +42,9 @@ def test_function_transforms_and_the_inputs_left_to_torch():
     assert isinstance(Tanh(), torch.nn.Tanh)
     big = torch.randn(5000)
     assert torch.equal(Tanh()(big), tanh(big))
+
+
+def test_torch_compile_traces_torch_tanh(monkeypatch):
+    big = torch.randn(5000)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    assert torch.equal(tanh(big), torch.tanh(big))  # inductor fuses its own

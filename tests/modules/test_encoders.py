@@ -86,6 +86,13 @@ def test_mostly_distinct_or_huge_scalar_sets_are_still_exact():
     assert torch.equal(phi(small), _direct(phi, small, None))
     phi.dedupe_min_entries = 0
     assert phi(torch.zeros(5, 0, 1)).shape == (5, 4)
+    rows = []
+    handle = phi.phi1.register_forward_hook(lambda m, args, out: rows.append(args[0].shape[:-1]))
+    with pytest.MonkeyPatch.context() as patch:  # what torch.compile traces: no dynamic sizes
+        patch.setattr(torch.compiler, "is_compiling", lambda: True)
+        phi(small)
+    handle.remove()
+    assert rows == [small.shape[:-1]]
     x = small
     torch.testing.assert_close(torch.vmap(phi)(x), _direct(phi, x, None), rtol=0, atol=1e-6)
 
