@@ -150,7 +150,9 @@ class DeepSet(nn.Module):
         if mask is not None:
             # a masked entry points at an extra zero row: it adds nothing to its set's sum
             h = torch.cat([h, h.new_zeros(1, h.shape[-1])])
-            index = torch.where(mask.reshape(rows.shape), index, distinct.numel())
+            index = torch.where(
+                mask.expand(values.shape).reshape(rows.shape), index, distinct.numel()
+            )
         code = index.sort(-1).values  # [R, M]: a set's entries in one canonical order
         base = h.shape[0]
         renumber = base**size >= 2**62  # mixed-radix keys would overflow int64

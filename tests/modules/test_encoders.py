@@ -70,6 +70,8 @@ def test_scalar_sets_through_their_distinct_values_are_the_same_function(readout
     assert torch.equal(phi(x[:, :, perm], None if mask is None else mask[:, :, perm]), out)
     if masked:
         assert torch.equal(phi(torch.where(mask.unsqueeze(-1), x, 7.0), mask), out)
+        one = mask[:1]  # a mask that broadcasts over the batch, as the direct path allows
+        torch.testing.assert_close(phi(x, one), _direct(phi, x, one), rtol=0, atol=1e-6)
 
 
 def test_mostly_distinct_or_huge_scalar_sets_are_still_exact():
