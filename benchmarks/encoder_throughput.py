@@ -14,9 +14,9 @@ random env steps, it measures:
 
 and prints the ratio lean / deepsets of each. A third column, ``entrywise``, is the DeepSets
 encoder with every set evaluated element by element (``DeepSet.dedupe`` off: the computation
-before scalar sets went through their distinct values), and ``deep/entry`` what that saves. One CIMORL update runs two encoders (actor and
-critic), so these ratios bound what the choice changes in ``benchmarks/train_throughput.py``
-(``model.encoder=lean`` as an override).
+before scalar sets went through their distinct values), and ``deep/entry`` what that saves.
+One CIMORL update runs two encoders (actor and critic), so these ratios bound what the choice
+changes in ``benchmarks/train_throughput.py`` (``model.encoder=lean`` as an override).
 """
 
 from __future__ import annotations
