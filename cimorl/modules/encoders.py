@@ -92,6 +92,10 @@ class DeepSet(nn.Module):
     the FLOPs; for small inputs, when more than a quarter of the values are distinct, and under
     ``torch.vmap`` or ``torch.compile``, it computes directly.
 
+    ``forward(x, mask, project=A)`` returns ``Φ A^T`` instead of ``Φ`` (``A`` [H, F]): the next
+    layer's product with Φ, computed once per distinct set before the gather (the resource
+    encoder's delivery head takes Φ_k through its first layer this way).
+
     Args:
         in_features: D, the size of one set element.
         out_features: F.
@@ -120,7 +124,17 @@ class DeepSet(nn.Module):
         # an empty Sequential is the identity
         self.phi2 = mlp(out_features, out_features, hidden) if readout else nn.Sequential()
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        project: torch.Tensor | None = None,  # [H, F]
+    ) -> torch.Tensor:
+        if project is not None and project.shape[-1] != self.out_features:
+            raise ValueError(
+                f"DeepSet: project must have shape [H, {self.out_features}] (it multiplies Φ), "
+                f"got {tuple(project.shape)}"
+            )
         # torch.unique has no vmap rule (TorchRL's estimators vmap a critic over root and next)
         # and its data-dependent sizes break a torch.compile graph: both take the direct path
         if (
@@ -131,16 +145,19 @@ class DeepSet(nn.Module):
             and not is_batchedtensor(x)
             and not torch.compiler.is_compiling()
         ):
-            out = self._distinct(x.squeeze(-1), mask)
+            out = self._distinct(x.squeeze(-1), mask, project)
             if out is not None:
                 return out
         h = self.phi1(x)  # [..., M, F]
         if mask is not None:
             h = torch.where(mask.unsqueeze(-1), h, torch.zeros((), dtype=h.dtype, device=h.device))
-        return self.phi2(h.sum(-2))
+        out = self.phi2(h.sum(-2))
+        return out if project is None else nn.functional.linear(out, project)
 
-    def _distinct(self, values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor | None:
-        """Φ of scalar sets ``values`` [..., M] through their distinct values and sets, or None."""
+    def _distinct(
+        self, values: torch.Tensor, mask: torch.Tensor | None, project: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """Φ (or Φ A^T) of scalar sets ``values`` [..., M] through their distinct values and sets, or None."""
         size = values.shape[-1]
         rows = values.reshape(-1, size)  # [R, M]
         distinct, index = torch.unique(rows, return_inverse=True)  # [U], [R, M]
@@ -166,6 +183,8 @@ class DeepSet(nn.Module):
             0, which, torch.arange(rows.shape[0], device=which.device), "amin"
         )  # [S]: one row holding each distinct set
         pooled = self.phi2(h[code[first]].sum(-2))  # [S, F]
+        if project is not None:
+            pooled = nn.functional.linear(pooled, project)  # [S, H]: once per distinct set
         return pooled[which].reshape(*values.shape[:-1], pooled.shape[-1])
 
 
@@ -175,7 +194,10 @@ class ObjectiveHead(nn.Module):
     ``forward(rows, shared)`` computes ``g([rows_k, shared])`` for every row k with the first
     layer split by columns: the part of the input shared by all K_g rows (an agent's own state)
     is multiplied once, not K_g times; the parameters and the result (up to float rounding)
-    are those of ``g`` on the concatenation.
+    are those of ``g`` on the concatenation. ``forward(rows, shared, pre, pre_columns)`` takes
+    the ``pre_columns`` row columns after ``rows``' already multiplied by the first layer
+    (``pre`` [..., K_g, H], e.g. by :meth:`DeepSet.forward`'s ``project`` with
+    :meth:`columns`): ``g([rows_k, x_k, shared])`` with ``pre_k = W_x x_k``.
     """
 
     def __init__(self, in_features: int, features: int = 32, hidden: Sequence[int] = (32, 32)):
@@ -183,23 +205,37 @@ class ObjectiveHead(nn.Module):
         self.g = mlp(in_features, features, hidden, out_activation=True)
         self.score = nn.Linear(features, 1)
 
+    def columns(self, start: int, stop: int) -> torch.Tensor:
+        """The first layer's weight for input columns ``start:stop`` ([H, stop - start])."""
+        return self.g[0].weight[:, start:stop]
+
     def forward(
         self,
         x: torch.Tensor,  # [..., K_g, D_rows]
-        shared: torch.Tensor | None = None,  # [..., D - D_rows], the same for every row
+        shared: torch.Tensor | None = None,  # [..., D_shared], the same for every row
+        pre: torch.Tensor | None = None,  # [..., K_g, H]: W_x x_k of the next pre_columns
+        pre_columns: int = 0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        if shared is None:
+        if shared is None and pre is None:
             f = self.g(x)
         else:
             first: nn.Linear = self.g[0]
             cols = x.shape[-1]
-            if cols + shared.shape[-1] != first.in_features:
+            shared_cols = 0 if shared is None else shared.shape[-1]
+            if cols + pre_columns + shared_cols != first.in_features:
                 raise ValueError(
                     f"ObjectiveHead expects {first.in_features} input columns, got "
-                    f"{cols} per row + {shared.shape[-1]} shared"
+                    f"{cols} per row + {pre_columns} pre-multiplied + {shared_cols} shared"
                 )
-            own = nn.functional.linear(shared, first.weight[:, cols:], first.bias)  # [..., H]
-            h = nn.functional.linear(x, first.weight[:, :cols]) + own.unsqueeze(-2)
+            h = nn.functional.linear(x, first.weight[:, :cols])  # [..., K_g, H]
+            if pre is not None:
+                h = h + pre
+            start = cols + pre_columns
+            if shared is None:
+                h = h + first.bias
+            else:
+                own = nn.functional.linear(shared, first.weight[:, start:], first.bias)
+                h = h + own.unsqueeze(-2)  # [..., H] once per agent, not per row
             f = self.g[1:](h)  # [..., K_g, F]
         return f, self.score(f).squeeze(-1)
 
@@ -329,10 +365,12 @@ class ResourceEncoder(_ObjectiveEncoder):
         mate_mask: torch.Tensor,  # [*B, N, N-1]
     ) -> tuple[torch.Tensor, torch.Tensor]:
         phi_s = self.teammates(mate_rel, mate_mask)  # [*B, N, Fs]
-        phi_k = self.resources(resources.unsqueeze(-1))  # [*B, N, K, Fs]
+        d, fs = consumer_rel.shape[-1], self.resources.out_features
+        # g_deliver's first layer times Φ_k, once per distinct resource set: [*B, N, K, H]
+        phi_k = self.resources(resources.unsqueeze(-1), project=self.deliver.columns(d, d + fs))
         own = torch.cat([velocity, position, phi_s], -1)  # [*B, N, 2d + Fs]
         # g_deliver([p_i - ds_k, Φ_k, own]) for every k, own multiplied once
-        deliver = self.deliver(torch.cat([consumer_rel, phi_k], -1), own)
+        deliver = self.deliver(consumer_rel, own, pre=phi_k, pre_columns=fs)
         own = own.unsqueeze(-2)
         return self._finish([deliver, self.collision(own), self.connectivity(own)])
 

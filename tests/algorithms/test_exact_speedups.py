@@ -86,15 +86,15 @@ def test_two_iterations_match_the_resource_sets_encoded_entry_by_entry(monkeypat
     used = []
     distinct = DeepSet._distinct
 
-    def counted(self, values, mask):
-        out = distinct(self, values, mask)
+    def counted(self, values, mask, project):
+        out = distinct(self, values, mask, project)
         used.append(out is not None)
         return out
 
     monkeypatch.setattr(DeepSet, "_distinct", counted)
     deduplicated = _train(True, ["algo=cimorl"], monkeypatch)
     assert used and all(used)  # every resource-set call took the distinct-values path
-    monkeypatch.setattr(DeepSet, "_distinct", lambda self, values, mask: None)
+    monkeypatch.setattr(DeepSet, "_distinct", lambda self, values, mask, project: None)
     _assert_same_runs(deduplicated, _train(True, ["algo=cimorl"], monkeypatch))
 
 

@@ -265,6 +265,47 @@ def test_split_first_layer_matches_the_concatenated_formula(kind):
         enc.attack(torch.zeros(1, 2, 3), torch.zeros(1, 4))
 
 
+@KINDS
+def test_delivery_head_multiplies_each_distinct_resource_set_once(kind):
+    """Φ_k through g_deliver's first layer per distinct set: the concatenated formula's values and gradients."""
+    torch.manual_seed(0)
+    enc = RESOURCE[kind](dim=2)
+    obs = _resource_obs(n_envs=32)["agents", "observation"]
+    args = [obs[k] for k in enc.observation_keys]
+    assert args[3].numel() >= enc.resources.dedupe_min_entries  # the distinct-values path
+    projected = []
+    hook = enc.resources.phi1.register_forward_hook(lambda m, a, out: projected.append(out.shape))
+    features, _ = enc(*args)
+    hook.remove()
+    assert projected[0][0] < args[3].numel() // 4  # φ1 ran on distinct values only
+    reference = _reference_resource(enc, *args)
+    torch.testing.assert_close(features, reference, rtol=0, atol=2e-6)
+    params = list(enc.parameters())
+    grads = torch.autograd.grad(features.square().sum(), params, allow_unused=True)
+    expected = torch.autograd.grad(reference.square().sum(), params, allow_unused=True)
+    for g, e in zip(grads, expected, strict=True):
+        assert (g is None) == (e is None)
+        if g is not None:
+            torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("size", [4, 64], ids=["direct", "distinct"])
+def test_deepset_projection_is_the_product_with_phi(size):
+    torch.manual_seed(0)
+    phi = DeepSet(1, 8, hidden=(16,))
+    x = torch.randint(0, 4, (size, 5, 3, 1)).float()
+    mask = torch.rand(size, 5, 3) > 0.2
+    a = torch.randn(6, 8)
+    torch.testing.assert_close(
+        phi(x, mask, project=a), torch.nn.functional.linear(phi(x, mask), a), rtol=0, atol=1e-5
+    )
+    with pytest.raises(ValueError, match=r"project must have shape \[H, 8\]"):
+        phi(x, mask, project=torch.randn(6, 7))
+    head = RESOURCE["deepsets"](dim=2).deliver
+    with pytest.raises(ValueError, match="pre-multiplied"):
+        head(torch.zeros(1, 4, 2), torch.zeros(1, 36), pre=torch.zeros(1, 4, 32), pre_columns=31)
+
+
 def test_lean_encoders_are_far_smaller():
     for deep, lean in (
         (ResourceEncoder, LeanResourceEncoder),
