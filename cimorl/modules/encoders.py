@@ -221,6 +221,12 @@ class ObjectiveHead(nn.Module):
         else:
             first: nn.Linear = self.g[0]
             cols = x.shape[-1]
+            if (pre is None) != (pre_columns == 0):
+                raise ValueError(
+                    f"ObjectiveHead: pre and pre_columns go together (the columns pre stands "
+                    f"for), got pre_columns={pre_columns} with pre "
+                    f"{'missing' if pre is None else 'given'}"
+                )
             shared_cols = 0 if shared is None else shared.shape[-1]
             if cols + pre_columns + shared_cols != first.in_features:
                 raise ValueError(
@@ -366,11 +372,11 @@ class ResourceEncoder(_ObjectiveEncoder):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         phi_s = self.teammates(mate_rel, mate_mask)  # [*B, N, Fs]
         d, fs = consumer_rel.shape[-1], self.resources.out_features
-        # g_deliver's first layer times Φ_k, once per distinct resource set: [*B, N, K, H]
-        phi_k = self.resources(resources.unsqueeze(-1), project=self.deliver.columns(d, d + fs))
+        # W_Φ Φ_k, g_deliver's first layer on Φ_k, once per distinct resource set: [*B, N, K, H]
+        w_phi_k = self.resources(resources.unsqueeze(-1), project=self.deliver.columns(d, d + fs))
         own = torch.cat([velocity, position, phi_s], -1)  # [*B, N, 2d + Fs]
         # g_deliver([p_i - ds_k, Φ_k, own]) for every k, own multiplied once
-        deliver = self.deliver(consumer_rel, own, pre=phi_k, pre_columns=fs)
+        deliver = self.deliver(consumer_rel, own, pre=w_phi_k, pre_columns=fs)
         own = own.unsqueeze(-2)
         return self._finish([deliver, self.collision(own), self.connectivity(own)])
 

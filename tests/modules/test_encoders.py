@@ -304,6 +304,8 @@ def test_deepset_projection_is_the_product_with_phi(size):
     head = RESOURCE["deepsets"](dim=2).deliver
     with pytest.raises(ValueError, match="pre-multiplied"):
         head(torch.zeros(1, 4, 2), torch.zeros(1, 36), pre=torch.zeros(1, 4, 32), pre_columns=31)
+    with pytest.raises(ValueError, match="pre and pre_columns go together"):
+        head(torch.zeros(1, 4, 34), torch.zeros(1, 36), pre_columns=32)
 
 
 def test_lean_encoders_are_far_smaller():
