@@ -73,7 +73,8 @@ def _app(cfg: DictConfig) -> None:
     gap = score["sim_to_real"]
     lines.append(
         "replayed: the simulated scenario stepped with the setpoints sent (position gap max "
-        f"{gap['position_error_max']:.3g}, mean {gap['position_error_mean']:.3g} arena units); "
+        f"{gap['position_error_max']:.3g}, mean {gap['position_error_mean']:.3g} arena units over "
+        f"{gap['scored_steps']} steps on the grid); "
         "simulated: the policy closed loop in simulation from the same start"
     )
     fails = {k: v for k, v in score["failsafes"].items() if v}

@@ -201,7 +201,7 @@ class MAVLinkSwarmEnv(EnvBase):
         self.counters: dict[str, int] = self.recorder.counters
         self.events: list[dict[str, Any]] = self.recorder.events
         #: the ``rate_hz`` grid of the steps and its measured periods
-        self.clock = TickClock(self.period, self.recorder)
+        self.clock = TickClock(self.period, self.recorder, self.config.tick_tolerance)
         self.periods: list[float] = self.clock.periods  # measured tick-to-tick periods (s)
         #: who holds, who lands
         self.failsafes = Failsafes(self.num_vehicles, self.config, self.recorder)
@@ -360,6 +360,8 @@ class MAVLinkSwarmEnv(EnvBase):
         overrun = self.clock.wait()
         now = self.swarm.poll()
         ned = self.swarm.measured()
+        if not overrun:  # one event per missed tick: a measurement taken off its tick
+            overrun = self.clock.late(time.monotonic())
         moved = self._arena_motion(ned, prev["step_count"] + 1)
         state = sc.events(prev, moved)
         obs, adj, rew = sc.outputs(prev, state)

@@ -86,6 +86,8 @@ class MAVLinkConfig:
     start_tolerance: float = 0.05  # reset: every vehicle within this (arena units) of its start
     start_timeout: float = 10.0  # ... within this many seconds (else an event, not an error)
     stale_after: float = 0.25  # telemetry older than this: hold
+    tick_tolerance: float = 0.25  # periods a wake-up or a measurement may come after its tick
+    # before the step counts as an overrun (a busy or paused machine: the setpoint flew longer)
     link_lost_after: float = 1.0  # no message at all for this long: the link is lost (hold)
     land_after: float = 2.0  # lost for this much longer: land
     safety_radius: float = 0.5  # metres: closer pairs closing in hold
@@ -100,6 +102,7 @@ class MAVLinkConfig:
             "start_tolerance",
             "start_timeout",
             "stale_after",
+            "tick_tolerance",
             "link_lost_after",
             "land_after",
         )

@@ -86,14 +86,23 @@ class EventRecorder:
 class TickClock:
     """The control loop's clock: a monotonic grid of ``period`` seconds, restarted every episode.
 
+    A step misses its tick (an ``overrun``) when it reaches :meth:`wait` after the tick, when its
+    sleep ends more than ``tolerance`` periods after the tick, or when its measurement
+    (:meth:`late`) is taken that long after it: on a busy or paused machine the vehicles fly the
+    last setpoint for longer than one period, which only the first case would otherwise show.
+
     Args:
         period: seconds between ticks (``1 / rate_hz``).
         recorder: where a missed tick is recorded (``"overrun"``).
+        tolerance: periods a wake-up or a measurement may come after its tick.
     """
 
-    def __init__(self, period: float, recorder: EventRecorder) -> None:
+    def __init__(self, period: float, recorder: EventRecorder, tolerance: float = 0.25) -> None:
+        if not tolerance > 0:
+            raise ValueError(f"TickClock tolerance must be > 0 periods, got {tolerance!r}")
         self.period = period
         self.recorder = recorder
+        self.tolerance = tolerance
         self.periods: list[float] = []  # measured tick-to-tick periods (s)
         self.slept = 0.0  # seconds the last wait slept
         self._next_tick: float | None = None
@@ -112,26 +121,41 @@ class TickClock:
         return self._next_tick - time.monotonic()
 
     def wait(self) -> bool:
-        """Sleep until the next tick of the grid; ``True`` if it was already missed."""
+        """Sleep until the next tick of the grid; ``True`` if it was missed (arrived after it, or
+        woke more than ``tolerance`` periods after it). The grid skips missed ticks: no drift."""
         now = time.monotonic()
         self.slept = 0.0
         if self._next_tick is None:
             self._next_tick = now + self.period
-        overrun = now > self._next_tick
-        if overrun:
-            missed = math.floor((now - self._next_tick) / self.period) + 1
-            self.recorder.event("overrun", late=round(now - self._next_tick, 4), missed=missed)
-            self._next_tick += missed * self.period
-            tick = now
-        else:
+        tick = now
+        if now <= self._next_tick:
             time.sleep(self._next_tick - now)
             tick = time.monotonic()
             self.slept = tick - now  # when it actually woke (its jitter is measured)
+        late = tick - self._next_tick
+        overrun = now > self._next_tick or late > self.tolerance * self.period
+        if overrun:
+            missed = math.floor(late / self.period) + 1
+            at = "step" if now > self._next_tick else "wake"
+            self.recorder.event("overrun", late=round(late, 4), missed=missed, at=at)
+            self._next_tick += missed * self.period
+        else:
             self._next_tick += self.period
         if self._last_tick is not None:
             self.periods.append(tick - self._last_tick)
         self._last_tick = tick
         return overrun
+
+    def late(self, now: float) -> bool:
+        """``True`` (and an ``overrun`` event) if a measurement taken at ``now`` is more than
+        ``tolerance`` periods after the last tick: the state it reads is not the tick's."""
+        if self._last_tick is None:
+            return False
+        late = now - self._last_tick
+        if late <= self.tolerance * self.period:
+            return False
+        self.recorder.event("overrun", late=round(late, 4), missed=0, at="measure")
+        return True
 
 
 class Failsafes:

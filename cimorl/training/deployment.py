@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -122,16 +123,23 @@ def _simulated(env_cfg: Any, local_state: bool) -> Any:
 
 
 def _open_loop(
-    env_cfg: Any, flown: TensorDict, log: Path, arena: ArenaBox
+    env_cfg: Any, flown: TensorDict, log: Path, arena: ArenaBox, period: float
 ) -> tuple[dict[str, float], TensorDict]:
     """The simulated scenario stepped with the setpoints the vehicles were sent (holds included),
-    from the measured start: the position gap (arena units) and that replay's rollout."""
+    from the measured start: the position gap (arena units) and that replay's rollout.
+
+    A step off the grid (an overrun, or telemetry older than one ``period``: a busy or paused
+    machine) is not scored, and the replay goes on from the state measured after it; a stale
+    measurement is no anchor, so the replay restarts again at the next step."""
     sim = make_env_factory(env_cfg)(1, 0)
     sc = sim.scenario
     steps = read_flight_log(log)["episodes"][-1]["steps"][: flown.shape[0]]
     td = sim.reset(TensorDict({"state": flown[0]["state"].unsqueeze(0)}, [1]))
-    out, gaps = [], []
-    n = sc.group_size
+    out, gaps, anchored = [], [], True
+    n, T = sc.group_size, flown.shape[0]
+    ages = torch.cat([flown["next", g, "telemetry_age"].reshape(T, -1) for g in sc.group_names], -1)
+    fresh = ages.amax(-1) <= period  # [T] (ages [T, V])
+    on_grid = ~flown["next", "overrun"].reshape(T) & fresh
     for t, record in enumerate(steps):
         ned = torch.tensor(record["setpoint"], dtype=torch.float64)
         ref = arena.from_ned(ned, sc.dim).float().clamp(-1.0, 1.0)  # [V, dim]
@@ -140,11 +148,19 @@ def _open_loop(
         stepped = sim.step(td)
         out.append(stepped.select(*[("next", g, "reward") for g in sc.group_names]).clone())
         td = stepped["next"].exclude(*[(g, "reward") for g in sc.group_names])
-        real = flown[t]["next", "state", "pos"]
-        gaps.append((td["state", "pos"][0] - real).norm(dim=-1).max())
-    gap = torch.stack(gaps)
+        measured = flown[t]["next", "state"]
+        if bool(on_grid[t]) and anchored:
+            gaps.append((td["state", "pos"][0] - measured["pos"]).norm(dim=-1).max())
+        else:  # go on from the measured state (an anchor only if it is this step's)
+            td = sim.reset(TensorDict({"state": measured.unsqueeze(0).clone()}, [1]))
+            anchored = bool(fresh[t])
     sim.close()
-    summary = {"position_error_max": float(gap.max()), "position_error_mean": float(gap.mean())}
+    gap = torch.stack(gaps) if gaps else torch.full((1,), math.nan)
+    summary = {
+        "position_error_max": float(gap.max()),
+        "position_error_mean": float(gap.mean()),
+        "scored_steps": len(gaps),
+    }
     return summary, torch.stack(out, 1)[0]
 
 
@@ -263,7 +279,7 @@ def deploy(
     groups = scenario.group_names
     twin = _rollout(twin_module, twin_env, td.shape[0], td[0]["state"].unsqueeze(0))
     twin_env.close()
-    gap, replayed = _open_loop(env_cfg, td, log, box)
+    gap, replayed = _open_loop(env_cfg, td, log, box, env.period)
     periods = torch.tensor(env.periods) if env.periods else torch.zeros(1)
     status = env.status()
     score = {

@@ -32,6 +32,8 @@ OPTIONS = dict(n_agents=3, n_consumers=2, max_steps=250)
 #: accept wherever the vehicles are at reset (no flight to the start): fast tests
 NO_FLY = dict(start_tolerance=5.0)
 OPEN: list = []
+#: the simulator's telemetry period (50 Hz): a measurement within two of them is this step's
+FRESH = 0.02
 
 
 @pytest.fixture(autouse=True)
@@ -152,17 +154,23 @@ def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_l
     assert overruns <= 5, f"{overruns} overruns: the machine is too busy for a 20 Hz check"
     sim = ResourceAssignmentEnv(num_envs=1, **OPTIONS)
     out = sim.reset(TensorDict({"state": start.unsqueeze(0)}, [1]))
-    errors, sim_rewards, kept = [], [], []
+    errors, sim_rewards, kept, anchored = [], [], [], True
     for action, real in zip(actions, flown, strict=True):
         out = sim.step(out.set(("agents", "action"), action.unsqueeze(0)))["next"]
-        if bool(real["overrun"]):
-            # a missed tick: the vehicles flew that setpoint for longer than one step, so the
-            # simulated flight goes on from where they were measured, and that step is not scored
+        # a step on the grid: its tick kept (an overrun: a busy or paused machine flew that
+        # setpoint for longer than one step) and telemetry of this step (a paused process reads
+        # what its vehicles sent before the pause)
+        fresh = bool(real["agents", "telemetry_age"].max() < 2 * FRESH)
+        if bool(real["overrun"]) or not fresh or not anchored:
+            # the simulated flight goes on from where the vehicles were measured, and that step
+            # is not scored; a stale measurement is no anchor: restart again at the next step
             out = sim.reset(TensorDict({"state": real["state"].unsqueeze(0)}, [1]))
+            anchored = fresh
             continue
         errors.append((out["state", "pos"][0] - real["state", "pos"]).norm(dim=-1).max())
         sim_rewards.append(out["agents", "reward"][0])
         kept.append(real["agents", "reward"])
+    assert len(errors) >= 80, f"{len(errors)} of 100 steps on the grid: the machine is too busy"
     errors = torch.stack(errors)
     # the tolerance docs/mavlink.md states: 100 Hz vehicle physics vs the 20 Hz scenario step,
     # and telemetry up to one 50 Hz period old
@@ -388,3 +396,38 @@ def test_the_clock_says_how_long_until_its_next_tick(monkeypatch):
     assert clock.time_left() == pytest.approx(0.03)
     clock.restart()
     assert clock.time_left() == 0.05
+
+
+def test_a_late_wake_or_a_late_measurement_is_a_missed_tick(monkeypatch):
+    """A paused or busy machine wakes the loop late: past ``tick_tolerance`` periods that step is an
+    overrun (the vehicles flew its setpoint for longer), the grid skips what was missed, and a
+    measurement taken that late is one too; jitter within the tolerance is not."""
+    from types import SimpleNamespace
+
+    from cimorl.envs import mavlink_safety
+    from cimorl.envs.mavlink_safety import EventRecorder, TickClock
+
+    now, oversleep = [100.0], [0.0]
+    fake = SimpleNamespace(
+        monotonic=lambda: now[0], sleep=lambda s: now.__setitem__(0, now[0] + s + oversleep[0])
+    )
+    monkeypatch.setattr(mavlink_safety, "time", fake)
+    recorder = EventRecorder(0.0)
+    clock = TickClock(0.05, recorder, tolerance=0.25)
+    oversleep[0] = 0.01  # 0.2 periods of jitter: on its tick
+    assert clock.wait() is False and not clock.late(now[0] + 0.002)
+    oversleep[0] = 0.07  # the grid's next tick is 100.10; it wakes at 100.17 (1.4 periods late)
+    assert clock.wait() is True
+    assert recorder.events[-1] == {
+        "t": 100.17,
+        "event": "overrun",
+        "late": 0.07,
+        "missed": 2,
+        "at": "wake",
+    }
+    oversleep[0] = 0.0
+    assert clock.wait() is False and now[0] == pytest.approx(100.20)  # back on the grid, no drift
+    assert clock.late(now[0] + 0.02) is True and recorder.events[-1]["at"] == "measure"
+    assert recorder.counters["overrun"] == 2
+    with pytest.raises(ValueError, match="tolerance"):
+        TickClock(0.05, recorder, tolerance=0.0)

@@ -41,8 +41,10 @@ def test_a_dry_run_flies_the_policy_and_writes_log_score_and_plot(
     assert overruns == sum(bool(s["overrun"]) for s in steps)
     if overruns <= 5:  # the loop kept its rate: consistent with the simulated scenario stepped
         # with the same setpoints from the same start, within the tolerance docs/mavlink.md states
+        # (steps off the grid are not scored: the replay restarts from the measured state)
         gap = score["sim_to_real"]
         assert gap["position_error_max"] < 0.15 and gap["position_error_mean"] < 0.05, gap
+        assert 200 - 2 * overruns - 10 <= gap["scored_steps"] <= 200, gap
     flight, replayed = (torch.tensor(score[k]) for k in ("flight_return", "replayed_return"))
     assert torch.allclose(flight, replayed, rtol=0.1, atol=0.05), (flight, replayed)
     assert score["weight_odes_limited"] == 1 and score["exchanges_per_step"] == 1
@@ -59,6 +61,52 @@ def test_several_teams_fly_with_given_weights(checkpoints, tmp_path):
     score = deploy(checkpoints["momappo"], tmp_path, dry_run=True, steps=5, weights=[0.5, 0.5])
     assert score["steps"] == 5 and score["exchanges_per_step"] is None
     assert len(score["flight_return"]) == 2
+
+
+def test_the_open_loop_replay_restarts_after_a_missed_tick_and_a_stale_measurement(tmp_path):
+    """The simulated scenario as the vehicles: a setpoint flown for two steps (an overrun) and a
+    stale measurement are not scored and the replay restarts from the measured state, so the
+    other steps match exactly; scored without the restart, the overrun's lag stays in the gap."""
+    from tensordict import TensorDict
+
+    from cimorl.envs import ResourceAssignmentEnv
+    from cimorl.envs.flight_log import FlightLog
+    from cimorl.envs.mavlink import ArenaBox
+    from cimorl.training.deployment import _open_loop
+
+    options = {"n_agents": 3, "n_consumers": 2}
+    cfg = {"_target_": "cimorl.envs:ResourceAssignmentEnv", "max_steps": 50, "options": options}
+    vehicles = ResourceAssignmentEnv(num_envs=1, max_steps=50, **options)
+    arena, gen = ArenaBox(), torch.Generator().manual_seed(0)
+    log = FlightLog(tmp_path / "flight.jsonl", {})
+    td = vehicles.reset()
+    log.write("reset", state=td["state"][0])
+    rows = []
+    for t in range(20):
+        action = torch.rand(1, 3, 2, generator=gen) * 1.6 - 0.8
+        nxt = vehicles.step(td.set(("agents", "action"), action))["next"]
+        if t == 8:  # a missed tick: the vehicles flew this setpoint for two steps
+            nxt = vehicles.step(nxt.clone().set(("agents", "action"), action))["next"]
+        measured = rows[-1]["next", "state"] if t == 14 else nxt["state"][0]  # stale at 14
+        age = torch.full((3,), 0.3 if t == 14 else 0.01, dtype=torch.float64)
+        row = {
+            "state": td["state"][0],
+            "next": {"state": measured, "overrun": torch.tensor([t == 8])},
+        }
+        row["next"]["agents"] = {"telemetry_age": age}
+        rows.append(TensorDict(row, []))
+        log.write("step", setpoint=arena.to_ned(action[0]))
+        td = nxt
+    log.close()
+    flown = torch.stack(rows)
+    gap, replayed = _open_loop(cfg, flown, tmp_path / "flight.jsonl", arena, 0.05)
+    assert gap["scored_steps"] == 17 and gap["position_error_max"] < 1e-5, gap  # 8, 14, 15 left
+    assert replayed.shape == (20,)
+    flown["next", "overrun"][8] = False
+    assert (
+        _open_loop(cfg, flown, tmp_path / "flight.jsonl", arena, 0.05)[0]["position_error_max"]
+        > 0.01
+    )
 
 
 def test_exchanges_reach_every_weight_ode():
