@@ -25,7 +25,7 @@ from cimorl.algorithms.registry import register
 from cimorl.errors import ConfigError
 from cimorl.experts import ExpertPolicy, Planner, ScriptedExpert
 from cimorl.experts.factory import make_planner
-from cimorl.objectives.ppo_terms import expert_distance, masked_reduce
+from cimorl.objectives.ppo_terms import IMITATE, expert_distance, masked_reduce
 
 __all__ = [
     "CIMORLExpert",
@@ -59,6 +59,9 @@ class ExpertConfig:
     # expert-only minibatch steps after each update while alpha* < 1 (DAgger on the batch's own
     # states, weighted by 1 - alpha*): the imitation a scripted guide needs (docs/experts.md)
     imitation_steps: int = 0
+    # what the expert term imitates: both (mu* and sigma*, Eq. (12)) or mean (mu* only: the
+    # policy's sigma is left to PPO and the entropy bonus, not pulled to the expert's spread)
+    imitate: str = "both"
 
     def check(self) -> None:
         """A ``ValueError`` naming the first bad field (called by the algorithm's config: the
@@ -68,6 +71,7 @@ class ExpertConfig:
         check_range("algo.expert.preference", self.preference)
         check_range("algo.expert.ratio_floor", self.ratio_floor, 0.0, 1.0, low_open=True)
         check_range("algo.expert.imitation_steps", self.imitation_steps, 0)
+        check_choice("algo.expert.imitate", self.imitate, IMITATE)
         check_range("algo.expert.samples", self.samples, 1)
         check_range("algo.expert.horizon", self.horizon, 1)
         check_range("algo.expert.temperature", self.temperature, 0.0, low_open=True)
@@ -149,6 +153,10 @@ class ExpertTrained:
         c = self.config
         self.expert = build_expert(c.expert, env, self.modules, self.archive, c.gamma, c.name)
 
+    def loss_kwargs(self) -> dict[str, Any]:
+        """The base loss options, and what the expert term imitates (``algo.expert.imitate``)."""
+        return {**super().loss_kwargs(), "imitate": self.config.expert.imitate}
+
     def prepare(self, batch: TensorDictBase) -> TensorDictBase:
         """The base algorithm's preparation, then the expert's Gaussian for every frame."""
         super().prepare(batch)
@@ -173,7 +181,8 @@ class ExpertTrained:
 
     def imitate(self, batch: TensorDictBase, steps: int, scale: float = 1.0) -> float:
         """``steps`` minibatch steps of ``scale * expert_coeff * E[||mu* - mu||^2 + ||sigma* -
-        sigma||^2]`` (Eq. (12)'s expert term alone) on ``batch``'s frames; the mean loss."""
+        sigma||^2]`` (Eq. (12)'s expert term alone; ``algo.expert.imitate=mean``: the first
+        norm only) on ``batch``'s frames; the mean loss."""
         c = self.config
         data = batch.reshape(-1)
         total = 0.0
@@ -189,6 +198,7 @@ class ExpertTrained:
                     minibatch[keys.expert_scale],
                     acted[g, "loc"],
                     acted[g, "scale"],
+                    c.expert.imitate,
                 )  # [M, N]
                 mask = minibatch.get(keys.agent_mask, None)
                 loss = loss + masked_reduce(distance, "mean", mask)

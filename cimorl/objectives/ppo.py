@@ -30,6 +30,7 @@ from torchrl.objectives.value import ValueEstimatorBase
 from cimorl._utils import as_tuple, check_shape, require
 from cimorl.objectives.ppo_keys import PPOKeys, expert_entries, group_defaults
 from cimorl.objectives.ppo_terms import (
+    IMITATE,
     REDUCTIONS,
     CriticLossType,
     critic_distance,
@@ -100,6 +101,8 @@ class MultiObjectivePPOLoss(LossModule):
         normalize_advantage: standardise the team advantage over the (unmasked) batch.
         loss_critic_type: ``"l2"`` (the paper's squared error), ``"l1"`` or ``"smooth_l1"``.
         reduction: ``"mean"`` or ``"sum"`` over the batch and the agents.
+        imitate: what ``loss_expert`` imitates: ``"both"`` (the expert's mean and standard
+            deviation, Eq. (12)) or ``"mean"`` (the policy's σ left to PPO and the entropy).
 
     Examples:
         A new scalarisation is one hook (here: PPO on the team advantage of objective 0):
@@ -166,6 +169,7 @@ class MultiObjectivePPOLoss(LossModule):
         normalize_advantage: bool = True,
         loss_critic_type: CriticLossType = "l2",
         reduction: str = "mean",
+        imitate: str = "both",
     ) -> None:
         if not hasattr(actor_network, "get_dist"):
             raise ValueError(
@@ -178,6 +182,8 @@ class MultiObjectivePPOLoss(LossModule):
             )
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+        if imitate not in IMITATE:
+            raise ValueError(f"imitate must be one of {list(IMITATE)}, got {imitate!r}")
         if not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon}")
         if use_expert not in (None, True, False):
@@ -191,6 +197,7 @@ class MultiObjectivePPOLoss(LossModule):
         self.normalize_advantage = bool(normalize_advantage)
         self.loss_critic_type = loss_critic_type
         self.reduction = reduction
+        self.imitate = imitate
         try:
             device = next(actor_network.parameters()).device
         except StopIteration:
@@ -480,7 +487,9 @@ class MultiObjectivePPOLoss(LossModule):
             loc, scale = self._require(td, "loc"), self._require(td, "scale")
             self._check("expert_loc", expert_loc, loc.shape, " (the actor's loc)")
             self._check("expert_scale", expert_scale, scale.shape, " (the actor's scale)")
-            imitation = expert_distance(expert_loc, expert_scale, loc, scale)  # [*B, N]
+            imitation = expert_distance(  # [*B, N]
+                expert_loc, expert_scale, loc, scale, self.imitate
+            )
             out.set(
                 "loss_expert",
                 self.expert_coeff * (1.0 - self.alpha) * self._reduce(imitation, mask),

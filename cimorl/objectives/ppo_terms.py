@@ -16,6 +16,7 @@ from torch.distributions import Distribution
 from torchrl.objectives.utils import distance_loss
 
 __all__ = [
+    "IMITATE",
     "REDUCTIONS",
     "CriticLossType",
     "critic_distance",
@@ -66,12 +67,24 @@ def masked_reduce(x: Tensor, reduction: Reduction, mask: Tensor | None = None) -
     return total / weight.sum() if reduction == "mean" else total
 
 
-def expert_distance(expert_loc: Tensor, expert_scale: Tensor, loc: Tensor, scale: Tensor) -> Tensor:
-    """``||mu* - mu||^2 + ||sigma* - sigma||^2`` ``[*B, N]`` of ``[*B, N, d]`` Gaussian parameters.
+#: what the expert term imitates: the expert's mean and standard deviation (Eq. (12)), or its
+#: mean only (the policy's σ left to PPO and the entropy bonus)
+IMITATE = ("both", "mean")
+
+
+def expert_distance(
+    expert_loc: Tensor, expert_scale: Tensor, loc: Tensor, scale: Tensor, imitate: str = "both"
+) -> Tensor:
+    """``||mu* - mu||^2 + ||sigma* - sigma||^2`` ``[*B, N]`` of ``[*B, N, d]`` Gaussian parameters
+    (``imitate="mean"``: ``||mu* - mu||^2`` alone).
 
     The expert's ``mu*``, ``sigma*`` are targets (detached); the gradient reaches the actor's.
     """
+    if imitate not in IMITATE:
+        raise ValueError(f"imitate must be one of {list(IMITATE)}, got {imitate!r}")
     imitation = distance_loss(expert_loc.detach(), loc, "l2").sum(-1)
+    if imitate == "mean":
+        return imitation
     return imitation + distance_loss(expert_scale.detach(), scale, "l2").sum(-1)
 
 

@@ -234,3 +234,39 @@ def test_imitation_steps_fit_the_policy_to_the_expert_on_the_batch():
     assert row["loss_imitation"] > 0
     with pytest.raises(ConfigError, match=r"algo\.expert\.imitation_steps"):
         build("algo=cimorl_guided", "algo.expert.imitation_steps=-1")
+
+
+def _scale_rows_grad(algo, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """``|grad|`` of the head's last layer, its loc rows and its scale rows, from loss_expert."""
+    last = [
+        m
+        for m in algo.modules["agents"].networks.head.net.modules()
+        if isinstance(m, torch.nn.Linear)
+    ][-1]
+    algo.optimiser.zero_grad(set_to_none=False)
+    algo.losses["agents"](batch.reshape(-1))["loss_expert"].backward()
+    loc_rows, scale_rows = last.weight.grad.chunk(2, 0)
+    return loc_rows.abs().sum(), scale_rows.abs().sum()
+
+
+def test_imitating_the_mean_only_leaves_the_policys_sigma_to_ppo():
+    """``algo.expert.imitate=mean``: the expert term and the DAgger steps pull μ to μ* and never
+    σ (its output rows get no gradient and do not move); ``both`` pulls both (Eq. (12))."""
+    for imitate, pulls_sigma in (("both", True), ("mean", False)):
+        _, env, algo = build(
+            "algo=cimorl_guided", "algo.expert.imitation_steps=2", f"algo.expert.imitate={imitate}"
+        )
+        algo.losses["agents"].set_alpha(0.5)
+        batch = collect(env, algo)
+        with torch.no_grad():
+            algo.prepare(batch)
+        loc_grad, scale_grad = _scale_rows_grad(algo, batch)
+        assert loc_grad > 0 and (scale_grad > 0) == pulls_sigma, imitate
+        head = algo.modules["agents"].networks.head.net
+        last = [m for m in head.modules() if isinstance(m, torch.nn.Linear)][-1]
+        before = last.weight.detach().clone()
+        algo.imitate(batch, 2)
+        moved = (last.weight.detach() - before).chunk(2, 0)
+        assert moved[0].abs().sum() > 0 and (moved[1].abs().sum() > 0) == pulls_sigma, imitate
+    with pytest.raises(ConfigError, match=r"algo\.expert\.imitate"):
+        build("algo=cimorl_guided", "algo.expert.imitate=sigma")

@@ -51,6 +51,10 @@ def test_the_per_sample_terms_sum_over_the_feature_dim_and_reach_only_the_actor(
     torch.testing.assert_close(d, torch.full((2, 3), 2 * 1.0 + 2 * 0.25))
     d.sum().backward()
     assert expert_loc.grad is None and expert_scale.grad is None and loc.grad is not None
+    mean_only = expert_distance(expert_loc, expert_scale, loc, scale, imitate="mean")
+    torch.testing.assert_close(mean_only, torch.full((2, 3), 2 * 1.0))  # no sigma term
+    with pytest.raises(ValueError, match="imitate must be one of"):
+        expert_distance(expert_loc, expert_scale, loc, scale, imitate="scale")
     pred, target = torch.zeros(2, 3, 4), torch.full((2, 3, 4), 2.0)
     torch.testing.assert_close(critic_distance(pred, target, "l2"), torch.full((2, 3), 16.0))
     torch.testing.assert_close(critic_distance(pred, target, "l1"), torch.full((2, 3), 8.0))
