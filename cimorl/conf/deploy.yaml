@@ -30,6 +30,7 @@ mavlink:             # MAVLinkConfig: timing, start-up and failsafes (seconds, m
   start_tolerance: 0.05
   start_timeout: 10.0
   stale_after: 0.25
+  tick_tolerance: 0.25  # periods a wake-up or measurement may trail its tick before an overrun
   link_lost_after: 1.0
   land_after: 2.0
   safety_radius: 0.5
