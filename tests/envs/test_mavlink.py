@@ -354,7 +354,9 @@ def test_the_step_loop_keeps_its_rate_without_drift():
     for _ in range(20):
         step(env, still)
     elapsed = time.monotonic() - start
-    assert abs(elapsed - 20 * env.period) < 2 * env.period + env.counters["overrun"] * env.period
+    # a missed tick is skipped, not made up: each overrun lengthens the loop by what it missed
+    missed = sum(e.get("missed", 1) for e in env.events if e["event"] == "overrun")
+    assert abs(elapsed - 20 * env.period) < (2 + missed) * env.period, (elapsed, missed)
     # a slow policy: one late step is reported and the grid is kept (no drift)
     time.sleep(0.12)
     out = step(env, still)
