@@ -133,6 +133,11 @@ class SimulatedSwarm:
         self._links: list = []
         self._boot = time.monotonic()
         self._history: list[tuple[float, torch.Tensor, torch.Tensor]] = []  # delayed telemetry
+        self._sampled = self._boot  # the time the current pos/vel are the state of
+        #: seconds the physics fell behind its 100 Hz grid, one entry per stall (> 2 steps late):
+        #: a thread starved of the GIL or a paused process; telemetry is stamped with the
+        #: physics time, so a stall shows as telemetry age, as an autopilot's late estimate would
+        self.stalls: list[float] = []
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> SimulatedSwarm:
@@ -196,11 +201,16 @@ class SimulatedSwarm:
     # ------------------------------------------------------------------ the loop
     def _run(self) -> None:
         next_physics = next_telemetry = next_heartbeat = time.monotonic()
+        stalled = False
         while not self._stop.is_set():
             now = time.monotonic()
             self._receive(now)
             if now >= next_physics:
-                self._physics(now)
+                behind = now - next_physics
+                if behind > 2 * self.pd.dt and not stalled:
+                    self.stalls.append(round(behind, 4))
+                stalled = behind > 2 * self.pd.dt
+                self._physics(now, next_physics)
                 next_physics += self.pd.dt
             if now >= next_telemetry:
                 self._telemetry(now)
@@ -221,7 +231,9 @@ class SimulatedSwarm:
     def _ms(self, now: float) -> int:
         return int((now - self._boot) * 1000)
 
-    def _physics(self, now: float) -> None:
+    def _physics(self, now: float, sampled: float) -> None:
+        """One physics step; ``sampled``: the grid time the new state is the state of (a step
+        caught up after a stall is stamped with its own time, not with ``now``)."""
         with self._lock:
             moving = torch.tensor(
                 [s.armed and not self._active(s, "freeze", now) for s in self.states]
@@ -235,7 +247,8 @@ class SimulatedSwarm:
             for i, s in enumerate(self.states):
                 if s.landing and self.pos[i, 2] >= -0.01:  # touched down: disarm
                     s.landing, s.armed = False, False
-            self._history.append((now, self.pos.clone(), self.vel.clone()))
+            self._sampled = sampled
+            self._history.append((sampled, self.pos.clone(), self.vel.clone()))
             lag = max((s.lag for s in self.states), default=0.0) + 1.0
             while self._history and self._history[0][0] < now - lag:
                 self._history.pop(0)
@@ -252,7 +265,7 @@ class SimulatedSwarm:
             for i, (link, s) in enumerate(zip(self._links, self.states, strict=True)):
                 if self._active(s, "drop", now):
                     continue
-                taken, pos, vel = now, self.pos, self.vel
+                taken, pos, vel = self._sampled, self.pos, self.vel
                 if self._active(s, "delay", now) and self._history:
                     taken, pos, vel = self._delayed(now, s.lag)
                 ms = self._ms(taken)  # the time the sample was taken, as autopilots stamp it

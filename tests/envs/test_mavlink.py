@@ -140,6 +140,7 @@ def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_l
     200-step flight of a trained policy: tests/training/test_deployment.py)."""
     log = tmp_path / "flight.jsonl"
     env = make_env(safety_radius=0.0, log=log)
+    swarm = env.simulator  # its stalls (physics behind its grid) explain a failure
     td = env.reset()
     gen = torch.Generator().manual_seed(0)
     target = torch.rand(3, 2, generator=gen) * 1.6 - 0.8
@@ -174,7 +175,7 @@ def test_a_waypoint_flight_matches_the_simulated_scenario_and_replays_from_its_l
     errors = torch.stack(errors)
     # the tolerance docs/mavlink.md states: 100 Hz vehicle physics vs the 20 Hz scenario step,
     # and telemetry up to one 50 Hz period old
-    assert errors.max() < 0.15 and errors.mean() < 0.05, (errors.max(), errors.mean())
+    assert errors.max() < 0.15 and errors.mean() < 0.05, (errors.max(), errors.mean(), swarm.stalls)
     real = torch.stack(kept).mean(1)  # [T', K] team means on the scored steps
     simulated = torch.stack(sim_rewards).mean(1)
     # events (deliveries, collisions) are discrete: measured, they often move by a step, and one

@@ -174,6 +174,33 @@ def test_faults_drop_freeze_silence_delay_and_garbage():
         link.close()
 
 
+@pytest.mark.integration
+def test_a_slow_physics_thread_shows_as_telemetry_age_not_as_fresh_stale_positions():
+    """Physics slower than its 100 Hz grid (a thread short of the GIL) is recorded as a stall,
+    and telemetry carries the physics time: it falls behind the wall clock instead of stamping
+    a late state as new (which made lagging vehicles look on time to the flight loop)."""
+    base = free_base(1)
+    link = ground(base)
+    with SimulatedSwarm(1, base) as swarm:
+        expect(link, "HEARTBEAT")
+        physics = swarm._physics
+
+        def slow(*args):  # 15 ms per 10 ms step
+            time.sleep(0.015)
+            return physics(*args)
+
+        swarm._physics = slow
+        time.sleep(0.6)
+        drain(link)
+        sample = expect(link, "LOCAL_POSITION_NED")
+        lag = (time.monotonic() - swarm._boot) - sample.time_boot_ms / 1000
+        assert lag > 0.1, lag  # ~0.2 s behind after 0.6 s at 2/3 speed
+        assert swarm.stalls and swarm.stalls[0] > 2 * swarm.pd.dt
+        swarm._physics = physics
+        assert wait_for(lambda: swarm._sampled > time.monotonic() - 0.05, 2.0)  # caught up
+        link.close()
+
+
 def test_closing_releases_everything_and_the_ports_can_be_reused():
     base = free_base(2)
     swarm = SimulatedSwarm(2, base).start()
