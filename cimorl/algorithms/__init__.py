@@ -7,7 +7,7 @@ no edit.
 
 from __future__ import annotations
 
-from cimorl.algorithms.base import Algorithm
+from cimorl.algorithms.base import Algorithm, make_adam
 from cimorl.algorithms.config import ModelConfig
 from cimorl.algorithms.registry import (
     AlgorithmEntry,
@@ -42,6 +42,7 @@ __all__ = [
     "PPOConfig",
     "build_algorithm",
     "get_algorithm",
+    "make_adam",
     "register",
     "registered",
     "to_config",

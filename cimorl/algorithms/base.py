@@ -22,7 +22,26 @@ from cimorl.errors import ConfigError
 from cimorl.modules import CIMORLModules
 from cimorl.objectives import ParetoArchive
 
-__all__ = ["Algorithm"]
+__all__ = ["Algorithm", "make_adam"]
+
+#: devices whose Adam has a fused kernel for floating-point parameters
+_FUSED_DEVICES = ("cpu", "cuda")
+
+
+def make_adam(params: Any, lr: float) -> torch.optim.Adam:
+    """``torch.optim.Adam`` over ``params`` (tensors or param-group dicts), fused where it can be.
+
+    Fused, one step is one kernel over every tensor instead of a Python loop per tensor (torch's
+    default on CPU): 0.72 against 4.85 ms per step for CIMORL's 117 parameter tensors, one thread
+    (``docs/benchmarks.md``). The same update to float rounding. Parameters on another device, or
+    not floating point, keep torch's default.
+    """
+    groups = list(params)
+    tensors = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]
+    fused = bool(tensors) and all(
+        p.device.type in _FUSED_DEVICES and p.dtype.is_floating_point for p in tensors
+    )
+    return torch.optim.Adam(groups, lr=lr, fused=True if fused else None)
 
 
 class Algorithm(abc.ABC):

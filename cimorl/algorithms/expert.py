@@ -184,15 +184,28 @@ class ExpertTrained:
         sigma||^2]`` (Eq. (12)'s expert term alone; ``algo.expert.imitate=mean``: the first
         norm only) on ``batch``'s frames; the mean loss."""
         c = self.config
-        data = batch.reshape(-1)
+        # what the steps read, selected once (indexing every key of the batch per step cost
+        # more than the step's optimiser); the actor's loc and scale without sampling an action
+        needed: list = []
+        parts = {}
+        for g, m in self.modules.items():
+            tk = self.losses[g].tensor_keys
+            in_keys = m.acting.in_keys
+            parts[g] = (in_keys, m.encoder, m.actor)
+            for key in (*in_keys, tk.expert_loc, tk.expert_scale, tk.agent_mask):
+                if key not in needed:
+                    needed.append(key)
+        data = batch.reshape(-1).select(*needed, strict=False)
         total = 0.0
         for _ in range(steps):
             idx = torch.randint(data.shape[0], (min(c.minibatch_size, data.shape[0]),))
             minibatch = data[idx]
             loss = 0.0
-            for g, m in self.modules.items():
+            for g, (in_keys, encoder, actor) in parts.items():
                 keys = self.losses[g].tensor_keys
-                acted = m.acting(minibatch.select(*m.acting.in_keys, strict=False).clone(False))
+                acted = actor.get_dist_params(
+                    encoder(minibatch.select(*in_keys, strict=False).clone(False))
+                )
                 distance = expert_distance(
                     minibatch[keys.expert_loc],
                     minibatch[keys.expert_scale],

@@ -35,7 +35,7 @@ from torchrl.modules import EGreedyModule
 from torchrl.objectives import HardUpdate, SoftUpdate
 
 from cimorl._utils import derived_seed, scenario_of
-from cimorl.algorithms.base import Algorithm
+from cimorl.algorithms.base import Algorithm, make_adam
 from cimorl.algorithms.config import AlgorithmConfig, ModelConfig, check_choice, check_range
 from cimorl.algorithms.registry import register, to_config
 from cimorl.envs import CompassActions, CompassReference, EpisodeWeights, compass_directions
@@ -208,7 +208,7 @@ class MOMIX(Algorithm):
             for loss in self.losses.values()
         ]
         self.params = self._unique_parameters()
-        self.optimiser = torch.optim.Adam(self.params, lr=c.lr)
+        self.optimiser = make_adam(self.params, c.lr)
         # training preferences: a stream of the training seed, apart from w* (the evaluation)
         gen = torch.Generator().manual_seed(derived_seed(self.seed, _WEIGHT_SET_STREAM))
         self.candidates = uniform_simplex(c.num_policy_weights, k, gen)

@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 
 from cimorl._utils import scenario_of
-from cimorl.algorithms.base import Algorithm
+from cimorl.algorithms.base import Algorithm, make_adam
 from cimorl.algorithms.config import AlgorithmConfig, ModelConfig, check_choice, check_range
 from cimorl.algorithms.registry import to_config
 from cimorl.errors import ConfigError
@@ -210,9 +210,8 @@ class PPOAlgorithm(Algorithm):
         self.loss_fns: dict[str, Callable[[TensorDictBase], TensorDictBase]] = dict(self.losses)
         self.params = self.parameters()
         self.param_groups = self.network_parameters()
-        self.optimiser = torch.optim.Adam(
-            [{"params": ps, "name": name} for name, ps in self.param_groups.items() if ps],
-            lr=c.lr,
+        self.optimiser = make_adam(
+            [{"params": ps, "name": name} for name, ps in self.param_groups.items() if ps], c.lr
         )
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
             self.optimiser,

@@ -41,13 +41,19 @@ def _figure(
     return fig, fig.subplots(nrows, ncols, squeeze=False, sharex=sharex, sharey=sharey)
 
 
-def _save(fig: Figure, path: PathLike, return_figure: bool = False) -> Path | tuple[Path, Figure]:
-    """Write ``fig`` to ``path`` as a PNG; return the path (and the figure if asked)."""
+def _save(
+    fig: Figure, path: PathLike, return_figure: bool = False, settle: bool = False
+) -> Path | tuple[Path, Figure]:
+    """Write ``fig`` to ``path`` as a PNG; return the path (and the figure if asked).
+
+    ``settle``: one layout pass ahead, which constrained layout needs to settle fixed-aspect
+    axes (the trajectories) beside an outside legend; other figures settle in one pass, and
+    the extra pass cost as much as the save (~0.6 s a figure).
+    """
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    # one layout pass ahead: constrained layout settles fixed-aspect axes (the trajectories)
-    # beside an outside legend only on its second pass
-    fig.draw_without_rendering()
+    if settle:
+        fig.draw_without_rendering()
     fig.savefig(out, format="png", dpi=_DPI)
     return (out, fig) if return_figure else out
 

@@ -411,4 +411,4 @@ def plot_trajectories(
     fig.legend(handles=handles, loc="outside right upper", fontsize="small")
     if title is not None:
         ax.set_title(_wrap(title, 4.3, 10.0), fontsize=10.0)
-    return _save(fig, path, return_figure)
+    return _save(fig, path, return_figure, settle=True)

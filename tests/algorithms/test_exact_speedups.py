@@ -98,6 +98,28 @@ def test_two_iterations_match_the_resource_sets_encoded_entry_by_entry(monkeypat
     _assert_same_runs(deduplicated, _train(True, ["algo=cimorl"], monkeypatch))
 
 
+def test_two_iterations_with_the_fused_adam_match_torchs_default_adam(monkeypatch):
+    """``make_adam`` fuses the step on CPU; two seeded iterations match the per-tensor Adam."""
+    import cimorl.algorithms.ppo as ppo
+
+    algo, collector = _build("algo=cimorl")
+    collector.shutdown()
+    assert algo.optimiser.defaults["fused"] is True  # CPU float parameters: the fused kernel
+    fused = _train(True, ["algo=cimorl"], monkeypatch)
+    monkeypatch.setattr(ppo, "make_adam", lambda params, lr: torch.optim.Adam(params, lr=lr))
+    _assert_same_runs(fused, _train(True, ["algo=cimorl"], monkeypatch))
+
+
+def test_make_adam_keeps_torchs_default_where_no_fused_kernel_runs():
+    from cimorl.algorithms import make_adam
+
+    cpu = torch.nn.Parameter(torch.zeros(3))
+    assert make_adam([cpu], 1e-3).defaults["fused"] is True
+    assert make_adam([{"params": [cpu], "name": "actor"}], 1e-3).defaults["fused"] is True
+    meta = torch.nn.Parameter(torch.zeros(3, device="meta"))
+    assert make_adam([cpu, meta], 1e-3).defaults["fused"] is None
+
+
 def _assert_same_runs(run: tuple, reference: tuple) -> None:
     """Two seeded runs of :func:`_train` agree: logged rows, GAE outputs, parameters."""
     rows, _, params, gae = run
