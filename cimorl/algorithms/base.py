@@ -32,9 +32,10 @@ def make_adam(params: Any, lr: float) -> torch.optim.Adam:
     """``torch.optim.Adam`` over ``params`` (tensors or param-group dicts), fused where it can be.
 
     Fused, one step is one kernel over every tensor instead of a Python loop per tensor (torch's
-    default on CPU): 0.72 against 4.85 ms per step for CIMORL's 117 parameter tensors, one thread
-    (``docs/benchmarks.md``). The same update to float rounding. Parameters on another device, or
-    not floating point, keep torch's default.
+    default on CPU): 1.5 against 5.8 ms per step inside CIMORL's update (117 parameter tensors,
+    one thread, ``docs/benchmarks.md``). The same update to float rounding. Parameters on another
+    device, or not floating point, keep torch's default. A group that names ``fused`` itself
+    keeps its own choice (as in ``torch.optim``).
     """
     groups = list(params)
     tensors = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]

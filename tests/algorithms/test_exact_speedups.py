@@ -104,7 +104,8 @@ def test_two_iterations_with_the_fused_adam_match_torchs_default_adam(monkeypatc
 
     algo, collector = _build("algo=cimorl")
     collector.shutdown()
-    assert algo.optimiser.defaults["fused"] is True  # CPU float parameters: the fused kernel
+    # CPU float parameters: the fused kernel, in every group (a group's own key would win)
+    assert [g["fused"] for g in algo.optimiser.param_groups] == [True] * 3
     fused = _train(True, ["algo=cimorl"], monkeypatch)
     monkeypatch.setattr(ppo, "make_adam", lambda params, lr: torch.optim.Adam(params, lr=lr))
     _assert_same_runs(fused, _train(True, ["algo=cimorl"], monkeypatch))
