@@ -236,13 +236,15 @@ def test_imitation_steps_fit_the_policy_to_the_expert_on_the_batch():
         build("algo=cimorl_guided", "algo.expert.imitation_steps=-1")
 
 
+def _last_linear(algo) -> torch.nn.Linear:
+    """The actor head's output layer: its first half of rows is loc, its second scale."""
+    head = algo.modules["agents"].networks.head.net
+    return [m for m in head.modules() if isinstance(m, torch.nn.Linear)][-1]
+
+
 def _scale_rows_grad(algo, batch) -> tuple[torch.Tensor, torch.Tensor]:
     """``|grad|`` of the head's last layer, its loc rows and its scale rows, from loss_expert."""
-    last = [
-        m
-        for m in algo.modules["agents"].networks.head.net.modules()
-        if isinstance(m, torch.nn.Linear)
-    ][-1]
+    last = _last_linear(algo)
     algo.optimiser.zero_grad(set_to_none=False)
     algo.losses["agents"](batch.reshape(-1))["loss_expert"].backward()
     loc_rows, scale_rows = last.weight.grad.chunk(2, 0)
@@ -262,8 +264,7 @@ def test_imitating_the_mean_only_leaves_the_policys_sigma_to_ppo():
             algo.prepare(batch)
         loc_grad, scale_grad = _scale_rows_grad(algo, batch)
         assert loc_grad > 0 and (scale_grad > 0) == pulls_sigma, imitate
-        head = algo.modules["agents"].networks.head.net
-        last = [m for m in head.modules() if isinstance(m, torch.nn.Linear)][-1]
+        last = _last_linear(algo)
         before = last.weight.detach().clone()
         algo.imitate(batch, 2)
         moved = (last.weight.detach() - before).chunk(2, 0)
