@@ -19,7 +19,7 @@ from cimorl.algorithms.registry import register
 from cimorl.errors import ConfigError
 from cimorl.modules import CIMORLModules
 from cimorl.objectives import CIMORLLoss
-from cimorl.objectives.cimorl import checked_preference
+from cimorl.objectives.cimorl import POLICY_SIGNALS, checked_preference
 
 __all__ = ["CIMORL", "CIMORLConfig"]
 
@@ -32,7 +32,7 @@ class CIMORLConfig(PPOConfig):
     weights_coeff: float = MISSING  # weight of loss_weights
     regret_coeff: float = MISSING  # weight of the regret inside loss_weights
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
-    policy_signal: str = MISSING  # weighted_sum | j_max (the paper), see CIMORLLoss
+    policy_signal: str = MISSING  # weighted_sum | j_max (the paper) | utility, see CIMORLLoss
     # the human-preference prior (Sec. IV-B, Remark): [K] for every agent, [N][K] per agent, or
     # {group: [K] | [N][K]} per team; null: none
     preference: Any = MISSING
@@ -55,7 +55,7 @@ class CIMORLConfig(PPOConfig):
         check_range("algo.weights_coeff", self.weights_coeff, 0.0)
         check_range("algo.regret_coeff", self.regret_coeff, 0.0)
         check_choice("algo.regret_kind", self.regret_kind, ("selection", "paper"))
-        check_choice("algo.policy_signal", self.policy_signal, ("j_max", "weighted_sum"))
+        check_choice("algo.policy_signal", self.policy_signal, POLICY_SIGNALS)
         check_range("algo.preference_coeff", self.preference_coeff, 0.0)
         check_range("algo.spectral_coeff", self.spectral_coeff, 0.0)
 
@@ -87,6 +87,7 @@ class CIMORL(PPOAlgorithm):
             regret_coeff=c.regret_coeff,
             regret_kind=c.regret_kind,
             policy_signal=c.policy_signal,
+            rho=c.rho,
             preference=self._preference(modules.group),
             preference_coeff=c.preference_coeff,
             archive_source=c.archive_source,

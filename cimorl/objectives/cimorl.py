@@ -23,7 +23,10 @@ from cimorl.objectives.scalarisation import worst_objective
 from cimorl.objectives.surrogate import clipped_surrogate, standardise
 from cimorl.objectives.utils import ARCHIVE_POINTS, archive_values, keep_out_of_state_dict
 
-__all__ = ["CIMORLLoss", "checked_preference"]
+__all__ = ["POLICY_SIGNALS", "CIMORLLoss", "checked_preference"]
+
+#: the policy advantages ``CIMORLLoss`` can scalarise with (its ``policy_signal``)
+POLICY_SIGNALS = ("j_max", "weighted_sum", "utility")
 
 ArchiveSource = Literal["value", "value_target"]
 
@@ -98,7 +101,15 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         policy_signal: ``"j_max"`` (the paper: the team advantage of the worst weighted
             objective) or ``"weighted_sum"`` (an ablation: ``sum_j sum_i w_ji A_ji / s_i``, every
             objective's advantage in every sample, as MOMAPPO's linear scalarisation gives it;
-            ``j_max_hist`` is still reported). ``loss_weights`` uses the same team advantage.
+            ``j_max_hist`` is still reported) or ``"utility"``: the (sub)gradient direction of the
+            utility the evaluation scores, Eq. (3) ``min_i sum_j w_ji g_ji + rho sum_ji g_ji``
+            with ``g = (V - z) / s`` the gain over the nadir in range units, i.e.
+            ``sum_j w_{j,b} A_{j,b} / s_b + rho sum_ji A_ji / s_i`` with ``b`` the binding
+            objective ``argmin_i sum_j w_ji g_ji`` (reported as ``binding_hist``). ``j_max`` and
+            ``weighted_sum`` read a large ``w_k`` as "serve k"; this utility's optimum has
+            ``J_k`` proportional to ``1 / w_k`` (docs/objectives.md, "Which way a weight
+            points"). ``loss_weights`` uses the same team advantage.
+        rho: the augmentation ``rho >= 0`` of the ``"utility"`` signal (the evaluation's).
         **kwargs: the options of :class:`MultiObjectivePPOLoss` (``clip_epsilon``,
             ``entropy_coeff``, ``critic_coeff``, ``expert_coeff``, ``alpha``, ``use_expert``,
             ``normalize_advantage``, ``loss_critic_type``, ``reduction``).
@@ -178,12 +189,15 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         policy_signal: str = "j_max",
         preference: Tensor | None = None,
         preference_coeff: float = 0.0,
+        rho: float = 0.01,
         **kwargs: Any,
     ) -> None:
-        if policy_signal not in ("j_max", "weighted_sum"):
+        if policy_signal not in POLICY_SIGNALS:
             raise ValueError(
-                f"policy_signal must be 'j_max' or 'weighted_sum', got {policy_signal!r}"
+                f"policy_signal must be one of {list(POLICY_SIGNALS)}, got {policy_signal!r}"
             )
+        if not rho >= 0:  # also NaN
+            raise ValueError(f"rho must be >= 0, got {rho}")
         if not hasattr(weight_sampler, "get_dist"):
             raise ValueError(
                 "weight_sampler must build the Dirichlet with get_dist(tensordict) (a "
@@ -215,6 +229,7 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         self.archive_points = int(archive_points)
         self.archive_source = archive_source
         self.policy_signal = policy_signal
+        self.rho = float(rho)
         device = self.alpha.device
         self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
         self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
@@ -340,15 +355,23 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         j_max = worst_objective(
             weights, value, utopia, nadir=nadir, normalisation=a.normalisation, eps=a.eps
         )  # [*B]
-        advantage = advantage / a.scale().to(value.dtype)  # each objective in deviation units
+        scale = a.scale().to(value.dtype)
+        advantage = advantage / scale  # each objective in deviation units
+        k = advantage.shape[-1]
+        diagnostics = {"j_max_hist": _share(j_max, k, value.dtype)}
         if self.policy_signal == "weighted_sum":  # the ablation: every objective, every sample
             team = (weights * advantage).sum((-1, -2))  # sum_j sum_i w_ji A_ji / s_i
+        elif self.policy_signal == "utility":  # d/dJ of min_i sum_j w_ji g_ji + rho sum g
+            gain = (value - nadir) / scale  # [*B, N, K]: V over the nadir, in range units
+            binding = (weights * gain).sum(-2).argmin(-1)  # [*B]
+            index = binding[..., None, None].expand(*advantage.shape[:-1], 1)
+            team = (weights * advantage).gather(-1, index).squeeze(-1).sum(-1)
+            team = team + self.rho * advantage.sum((-1, -2))
+            diagnostics["binding_hist"] = _share(binding, k, value.dtype)
         else:
             index = j_max[..., None, None].expand(*advantage.shape[:-1], 1)
             team = advantage.gather(-1, index).squeeze(-1).sum(-1)  # sum_j A_{j,j_max} / s_{j_max}
-        k = advantage.shape[-1]
-        hist = torch.bincount(j_max.reshape(-1), minlength=k).to(value.dtype)
-        return team, {"j_max_hist": hist / hist.sum().clamp_min(1)}
+        return team, diagnostics
 
     def _extra_terms(
         self,
@@ -387,6 +410,12 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         out.set("regret", self._mean(regret, mask))
         out.set("weights_clip_fraction", self._mean(clipped, mask))
         out.set("weights_kl_approx", self._mean(kl, mask))
+
+
+def _share(index: Tensor, k: int, dtype: torch.dtype) -> Tensor:
+    """``[K]``: the share of ``index``'s entries equal to each objective."""
+    hist = torch.bincount(index.reshape(-1), minlength=k).to(dtype)
+    return hist / hist.sum().clamp_min(1)
 
 
 def checked_preference(preference: Tensor | None, k: int) -> Tensor:

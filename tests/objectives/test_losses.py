@@ -400,8 +400,59 @@ def test_weighted_sum_signal_uses_every_objective_in_deviation_units(setup):
     torch.testing.assert_close(loss.team_advantage(td), expected)
     assert not torch.allclose(expected, paper.team_advantage(td))
     assert "j_max_hist" in loss(td).keys()
-    with pytest.raises(ValueError, match="policy_signal must be 'j_max' or 'weighted_sum'"):
+    with pytest.raises(
+        ValueError,
+        match=r"policy_signal must be one of \['j_max', 'weighted_sum', 'utility'\], got 'mean'",
+    ):
         CIMORLLoss.from_modules(m, policy_signal="mean")
+
+
+def test_utility_signal_is_the_gradient_direction_of_the_evaluated_utility(setup):
+    """policy_signal="utility": sum_j w_jb A_jb / s_b + rho sum_ji A_ji / s_i, b the binding objective."""
+    m, td, paper = setup
+    rho = 0.05
+    loss = CIMORLLoss.from_modules(m, archive=paper.archive, policy_signal="utility", rho=rho)
+    w, v, a = td["agents", "weights"], td["agents", "state_value"], td["agents", "advantage"]
+    archive = paper.archive
+    scale = archive.utopia - archive.nadir + archive.eps
+    gain = (v - archive.nadir) / scale  # [B, T, N, K]
+    expected = torch.empty(N_ENVS, T)
+    binding = torch.empty(N_ENVS, T, dtype=torch.long)
+    for b in range(N_ENVS):
+        for t in range(T):
+            utility = (w[b, t] * gain[b, t]).sum(0)  # [K]: the team's weighted gain per objective
+            i = int(utility.argmin())
+            binding[b, t] = i
+            expected[b, t] = (w[b, t, :, i] * a[b, t, :, i]).sum() / scale[i] + rho * (
+                a[b, t] / scale
+            ).sum()
+    torch.testing.assert_close(loss.team_advantage(td), expected)
+    out = loss(td)
+    share = torch.bincount(binding.reshape(-1), minlength=K).float() / binding.numel()
+    torch.testing.assert_close(out["binding_hist"], share)
+    with pytest.raises(ValueError, match=r"rho must be >= 0, got -0\.1"):
+        CIMORLLoss.from_modules(m, policy_signal="utility", rho=-0.1)
+
+
+def test_utility_signal_reads_a_weight_the_other_way_from_j_max(setup):
+    """At equal values the utility binds on the smallest weight, j_max on the largest."""
+    m, td, paper = setup
+    archive = paper.archive
+    td = td.clone(False)
+    middle = (archive.utopia + archive.nadir) / 2  # every objective halfway: equal gains
+    td["agents", "state_value"] = middle.expand_as(td["agents", "state_value"]).clone()
+    w = torch.tensor([0.4, 0.1, 0.2, 0.1, 0.15, 0.05]).expand_as(td["agents", "weights"])
+    td["agents", "weights"] = w.clone()
+    a = torch.zeros_like(td["agents", "advantage"])
+    a[..., 5] = 1.0  # only the smallest-weight objective (index 5) gains
+    td["agents", "advantage"] = a
+    scale = archive.utopia - archive.nadir + archive.eps
+    utility = CIMORLLoss.from_modules(m, archive=archive, policy_signal="utility", rho=0.0)
+    # the binding objective is the last one: its whole weighted advantage is the signal
+    expected = torch.full((N_ENVS, T), N * 0.05 / float(scale[5]))
+    torch.testing.assert_close(utility.team_advantage(td), expected)
+    # j_max reads the same weights as importance: it picks objective 0, whose advantage is 0
+    assert torch.equal(paper.team_advantage(td), torch.zeros(N_ENVS, T))
 
 
 def test_momappo_team_advantage_is_the_linear_scalarisation(setup):

@@ -14,6 +14,8 @@ regret_kind: selection
 # CIMORL learnt no front (quality runs, two seeds: EU -0.38 / -0.73, collision -3.0 / -4.3);
 # with weighted_sum it learnt deliveries and collision (EU +0.026 / +0.022, collision +0.8 / +0.1;
 # docs/benchmarks.md, "Learning quality"). algo.policy_signal=j_max gives the paper's form.
+# utility: the direction of the evaluated utility itself, Eq. (3) from the nadir, which reads a
+# weight the other way (a small w_k makes k the binding objective; docs/objectives.md).
 policy_signal: weighted_sum
 # the human-preference prior (Sec. IV-B, Remark): pulls the Dirichlet mean toward a preference,
 # [K] for every agent, [N][K] per agent or {team_0: [K], ...} per team; off while the coeff is 0
