@@ -301,6 +301,7 @@ def test_the_guided_presets_are_the_guided_algorithm_relative_actions_and_their_
     assert guided["experiment"] == {**base["experiment"], "total_frames": 30000}
     assert cpu60["experiment"] == {**base["experiment"], "total_frames": 100000}
     assert cpu60["algo"]["expert"].pop("imitation_steps") == 400  # the study's measured recipe
+    assert (cpu60["algo"].pop("alpha_max"), guided["algo"].pop("alpha_max")) == (0.5, 1.0)
     guided["algo"]["expert"].pop("imitation_steps")
     assert cpu60["algo"] == guided["algo"]
     rest = {k: v for k, v in base.items() if k not in ("algo", "model", "experiment")}

@@ -1,12 +1,16 @@
 # @package _global_
 # The CPU study preset (docs/benchmarks.md, "Learning quality"): `cimorl-train +preset=cpu60`,
 # the guided recipe (preset/guided.yaml, repeated here: a preset is one file) at the frame budget
-# that about an hour of one core of the 2-core machines buys, with the 400 DAgger steps per batch
-# it was measured with (the README's budget uses 100).
+# that about an hour of one core of the 2-core machines bought when it was set (~11 min today),
+# with the 400 DAgger steps per batch it was measured with (the README's budget uses 100), and
+# the guide's share kept at 0.5 for the second half of the run (alpha_max: on seeds 0-4 every
+# seed's EU over the front above the script's, conditioned EU 0.0273 +- 0.0003 against
+# 0.0239 +- 0.0062 without; docs/benchmarks.md, "Keeping the guide's share").
 defaults:
   - override /algo: cimorl_guided
   - override /model: relative
 algo:
+  alpha_max: 0.5
   expert:
     imitation_steps: 400
 experiment:
