@@ -22,6 +22,7 @@ from cimorl.algorithms.cimorl import CIMORL, CIMORLConfig
 from cimorl.algorithms.config import check_choice, check_range
 from cimorl.algorithms.momappo import MOMAPPO, MOMAPPOConfig
 from cimorl.algorithms.registry import register
+from cimorl.envs.heuristics import ROLES
 from cimorl.errors import ConfigError
 from cimorl.experts import ExpertPolicy, Planner, ScriptedExpert
 from cimorl.experts.factory import make_planner
@@ -56,6 +57,10 @@ class ExpertConfig:
     preference: float = 0.0
     # scripted: the smallest weight ratio the script divides by, in (0, 1] (ResourceHeuristic)
     ratio_floor: float = 1e-3
+    # scripted, attacker-defender: who rushes (AttackDefendHeuristic's `roles`): index (the
+    # reference: the first agents by index, which a shared policy cannot tell apart) or distance
+    # (the agents farthest from home among those each one senses: a function of its observation)
+    roles: str = "index"
     # expert-only minibatch steps after each update while alpha* < 1 (DAgger on the batch's own
     # states, weighted by 1 - alpha*): the imitation a scripted guide needs (docs/experts.md)
     imitation_steps: int = 0
@@ -70,6 +75,7 @@ class ExpertConfig:
         check_range("algo.expert.std", self.std, 0.0, low_open=True)
         check_range("algo.expert.preference", self.preference)
         check_range("algo.expert.ratio_floor", self.ratio_floor, 0.0, 1.0, low_open=True)
+        check_choice("algo.expert.roles", self.roles, ROLES)
         check_range("algo.expert.imitation_steps", self.imitation_steps, 0)
         check_choice("algo.expert.imitate", self.imitate, IMITATE)
         check_range("algo.expert.samples", self.samples, 1)
@@ -108,6 +114,8 @@ def build_expert(
                 max_states=config.max_states,
                 preference=config.preference,
                 ratio_floor=config.ratio_floor,
+                # the reference split is every script's default; another needs one that has it
+                roles=None if config.roles == "index" else config.roles,
             )
         except ValueError as err:  # no scripted controller: a config error of algo.expert.kind
             raise ConfigError(f"algo.expert.kind=scripted: {err}") from err

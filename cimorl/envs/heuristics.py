@@ -30,6 +30,10 @@ __all__ = ["AttackDefendHeuristic", "ResourceHeuristic"]
 
 _EPS = 1e-9
 
+#: who rushes in :class:`AttackDefendHeuristic`: the first agents by index, or the agents
+#: farthest from the own home among those each one senses (a function of its observation)
+ROLES = ("index", "distance")
+
 
 def _unit(v: torch.Tensor) -> torch.Tensor:
     """``v / |v|`` over the last dim (zero stays zero)."""
@@ -204,12 +208,22 @@ class ResourceHeuristic(TensorDictModuleBase):
 class AttackDefendHeuristic(TensorDictModuleBase):
     """Defend-home / rush-opponent script for the attacker–defender scenario, per agent.
 
-    In every team, the first ``round(rush * n)`` agents (by index) are **rushers**: they fly into
-    the home region of the team's first opponent (``safe_areas`` slot 0, the cyclic order's
-    next team). The others are **defenders**: they chase the nearest sensed opponent that is
-    inside or near the own home (within ``guard_radius`` of its centre), and otherwise hold the
-    own home's centre. Teammates closer than ``avoid_radius`` are stepped away from, as in
-    :class:`ResourceHeuristic`. Destroyed agents' actions are ignored by the scenario.
+    In every team, ``round(rush * n)`` agents are **rushers**: they fly into the home region of
+    the team's first opponent (``safe_areas`` slot 0, the cyclic order's next team). The others
+    are **defenders**: they chase the nearest sensed opponent that is inside or near the own home
+    (within ``guard_radius`` of its centre), and otherwise hold the own home's centre. Teammates
+    closer than ``avoid_radius`` are stepped away from, as in :class:`ResourceHeuristic`.
+    Destroyed agents' actions are ignored by the scenario.
+
+    Who rushes (``roles``): ``"index"`` (the reference) makes the first ``round(rush * n)``
+    agents by index rushers. The observation carries no index, so a policy with shared
+    parameters cannot imitate that split: two agents that see the same thing are told to do
+    opposite things, and a regression onto both actions lands between them. ``"distance"``
+    decides from the agent's own observation: among itself and the teammates it senses (``c``
+    agents), it rushes when fewer than ``round(rush * c)`` of them are farther from the own home
+    than it is. The agents far from home attack and those near it defend, and the script is a
+    function of each agent's observation (equivariant to a permutation of the agents), so a
+    shared policy can represent it.
 
     Args:
         groups: the teams to act for (``None``: every group whose observation is in the input,
@@ -218,6 +232,8 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         guard_radius: how far from the home centre a defender goes after an intruder.
         avoid_radius: teammates closer than this are stepped away from.
         avoid_step: length of the step away.
+        roles: who rushes: ``"index"`` (the first agents by index) or ``"distance"`` (the agents
+            farthest from the own home among those each one senses).
 
     Examples:
         >>> from cimorl.envs import AttackDefendEnv
@@ -234,8 +250,11 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         guard_radius: float = 0.5,
         avoid_radius: float = 0.15,
         avoid_step: float = 0.3,
+        roles: str = "index",
     ) -> None:
         super().__init__()
+        if roles not in ROLES:
+            raise ValueError(f"roles must be one of {ROLES}, got {roles!r}")
         if not 0.0 <= rush <= 1.0:
             raise ValueError(f"rush must be in [0, 1], got {rush}")
         for name, value in (
@@ -250,8 +269,22 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         self.guard_radius = float(guard_radius)
         self.avoid_radius = float(avoid_radius)
         self.avoid_step = float(avoid_step)
+        self.roles = roles
         self.in_keys = [] if groups is None else [(g, "observation") for g in groups]
         self.out_keys = [] if groups is None else [(g, "action") for g in groups]
+
+    def _rushers(self, obs: TensorDictBase, home: torch.Tensor) -> torch.Tensor:
+        """Which agents rush, ``[n, 1]`` (``roles="index"``) or ``[*B, n, 1]`` (``"distance"``)."""
+        position = obs["position"]  # [*B, n, d]
+        if self.roles == "index":
+            n = position.shape[-2]
+            return (torch.arange(n, device=position.device) < round(self.rush * n)).unsqueeze(-1)
+        mask = obs["teammates", "mask"]  # [*B, n, n-1]
+        mates = position.unsqueeze(-2) - obs["teammates", "rel_pos"]  # [*B, n, n-1, d]
+        own = (position - home).norm(dim=-1, keepdim=True)  # [*B, n, 1]
+        farther = (((mates - home.unsqueeze(-2)).norm(dim=-1) > own) & mask).sum(-1, keepdim=True)
+        count = 1 + mask.sum(-1, keepdim=True)  # itself and the teammates it senses
+        return farther < torch.round(self.rush * count)  # round half to even, as round()
 
     def _act(self, obs: TensorDictBase) -> torch.Tensor:
         """Position references ``[*B, n, d]`` of one team from its observation."""
@@ -259,8 +292,7 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         areas = obs["safe_areas", "rel_pos"]  # [*B, n, T, d]: opponents' homes first, own last
         home = position - areas[..., -1, :]
         target_home = position - areas[..., 0, :]
-        n = position.shape[-2]
-        rushers = torch.arange(n, device=position.device) < round(self.rush * n)
+        rushers = self._rushers(obs, home)  # [*B, n, 1] or [n, 1]
         # defenders: the nearest sensed opponent near the own home
         opp_rel = obs["opponents", "rel_pos"].flatten(-3, -2)  # [*B, n, (T-1) m, d]
         opp_mask = obs["opponents", "mask"].flatten(-2)  # [*B, n, (T-1) m]
@@ -272,7 +304,7 @@ class AttackDefendHeuristic(TensorDictModuleBase):
             -2, nearest.unsqueeze(-1).expand(*nearest.shape, opp_pos.shape[-1])
         ).squeeze(-2)
         defend = torch.where(torch.isfinite(nearest_dist), chase, home)
-        reference = torch.where(rushers.unsqueeze(-1), target_home, defend)
+        reference = torch.where(rushers, target_home, defend)
         reference = _avoid(
             position,
             reference,

@@ -10,12 +10,14 @@ delivering behaviour and the weights then move it away where they pay (docs/expe
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from cimorl.envs.heuristics import ROLES
 from cimorl.experts._base import ExpertPolicy, Planner
 from cimorl.objectives.pareto import ParetoArchive
 
@@ -38,6 +40,10 @@ class ScriptedExpert(Planner):
             choice, so the guide is a front, not one point. Refused for a script without it.
         ratio_floor: the script's ``ratio_floor`` (how far a near-zero weight can bend it);
             ``None`` keeps the script's own.
+        roles: the script's ``roles`` (who rushes in
+            :class:`~cimorl.envs.heuristics.AttackDefendHeuristic`; ``"distance"`` is a function
+            of each agent's observation, so a shared policy can imitate it); ``None`` keeps the
+            script's own. Refused for a script without it.
         max_states: states scripted per call at most (chunks, as every planner).
 
     Examples:
@@ -65,6 +71,7 @@ class ScriptedExpert(Planner):
         risk: float = 0.5,
         preference: float = 0.0,
         ratio_floor: float | None = None,
+        roles: str | None = None,
     ) -> None:
         super().__init__(scenario, policies, archive, gamma, risk)
         script = scenario.scripted_policy()
@@ -73,6 +80,9 @@ class ScriptedExpert(Planner):
                 f"{self.name}: {type(scenario).__name__} has no scripted controller "
                 "(Scenario.scripted_policy() returned None)"
             )
+        # a copy: the options below must not change the scenario's reference controller (a
+        # scenario may hand out one instance, the run's scripted row)
+        script = copy.deepcopy(script)
         if not std > 0.0:  # also rejects NaN
             raise ValueError(f"{self.name}: std must be > 0, got {std}")
         if not math.isfinite(preference):
@@ -88,6 +98,15 @@ class ScriptedExpert(Planner):
             script.preference = float(preference)
             if ratio_floor is not None:
                 script.ratio_floor = float(ratio_floor)
+        if roles is not None:
+            if not hasattr(script, "roles"):
+                raise ValueError(
+                    f"{self.name}: {type(script).__name__} has no 'roles' (who rushes is an "
+                    f"attacker-defender option); roles={roles!r} needs a script that has it"
+                )
+            if roles not in ROLES:
+                raise ValueError(f"{self.name}: roles must be one of {ROLES}, got {roles!r}")
+            script.roles = roles
         self.script, self.std = script, float(std)
         self.max_states = self._check_int("max_states", max_states)
         self.per_env = 1

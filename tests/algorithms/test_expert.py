@@ -206,6 +206,27 @@ def test_a_negative_preference_and_its_floor_reach_the_guide():
     )
 
 
+def test_distance_roles_reach_the_attack_defend_guide_and_are_refused_elsewhere():
+    """``algo.expert.roles=distance``: the guide splits rushers from defenders by observation."""
+    _, env, algo = build(
+        "algo=cimorl_guided",
+        "env=attack_defend",
+        "env.options.scripted_teams=3",
+        "env.num_envs=2",
+        "algo.expert.preference=0",
+        "algo.expert.roles=distance",
+    )
+    assert algo.expert.script.roles == "distance"
+    # the run's scripted reference (bounds.json's row) stays the reference split
+    assert scenario_of(env).scripted_policy().roles == "index"
+    assert build("algo=cimorl_guided", "env=attack_defend", "env.num_envs=2",
+                 "algo.expert.preference=0")[2].expert.script.roles == "index"  # fmt: skip
+    with pytest.raises(ConfigError, match="ResourceHeuristic has no 'roles'"):
+        build("algo=cimorl_guided", "algo.expert.roles=distance")
+    with pytest.raises(ConfigError, match=r"algo.expert.roles must be one of"):
+        build("algo=cimorl_guided", "algo.expert.roles=random")
+
+
 def test_momappo_guided_imitates_the_weight_aware_script():
     """``algo=momappo_guided``: the guided recipe on MOMAPPO (the baselines table's row)."""
     _, env, algo = build("algo=momappo_guided", "algo.expert.imitation_steps=2")

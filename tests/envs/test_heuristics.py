@@ -125,6 +125,55 @@ def test_an_agent_acts_from_its_own_observation_only(env, script):
     assert (action.abs() <= 1).all()
 
 
+def _swap_agents(td, group: str, i: int, j: int):
+    """``td`` with the observations of agents ``i`` and ``j`` of ``group`` exchanged."""
+    obs = td.get((group, "observation"))
+    perm = list(range(obs.shape[-1]))
+    perm[i], perm[j] = perm[j], perm[i]
+    out = td.clone()
+    out.set((group, "observation"), obs[..., perm].clone())
+    return out, perm
+
+
+@pytest.mark.parametrize("roles", ["index", "distance"])
+def test_distance_roles_follow_the_agents_and_index_roles_do_not(roles, one_thread):
+    # a shared policy sees observations, not indices: a script it can imitate gives an
+    # observation the same action in whichever agent's slot it is (equivariance)
+    env = AttackDefendEnv(num_envs=6, seed=3)
+    script = AttackDefendHeuristic(env.scenario.group_names, rush=0.4, roles=roles)
+    td = env.rollout(15, script)[:, -1].exclude("state")
+    group = env.scenario.group_names[0]
+    action = script(td.clone())[group, "action"]  # [E, n, d]
+    swapped, perm = _swap_agents(td, group, 0, 4)
+    moved = script(swapped)[group, "action"]
+    same = torch.isclose(moved, action[:, perm]).all(-1).all(-1)  # [E]
+    if roles == "distance":
+        assert same.all()
+    else:  # agent 0 rushes and agent 4 defends whatever they see: some env tells them apart
+        assert not same.all()
+
+
+def test_distance_roles_send_the_agents_farthest_from_home_and_keep_the_share(one_thread):
+    env = AttackDefendEnv(num_envs=8, seed=4)
+    group = env.scenario.group_names[0]
+    script = AttackDefendHeuristic([group], rush=0.4, roles="distance")
+    td = env.reset()
+    obs = td[group, "observation"]
+    home = obs["position"] - obs["safe_areas", "rel_pos"][..., -1, :]  # [E, n, d]
+    rush = script._rushers(obs, home).squeeze(-1)  # [E, n]
+    everyone = obs["teammates", "mask"].all(-1)  # [E, n]: the agent senses all its teammates
+    dist = (obs["position"] - home).norm(dim=-1)  # [E, n]
+    n = dist.shape[-1]
+    for e in torch.nonzero(everyone.all(-1)).flatten().tolist():
+        # with every teammate sensed, the round(0.4 * 5) = 2 farthest from home rush
+        expected = torch.zeros(n, dtype=torch.bool)
+        expected[dist[e].argsort(descending=True)[:2]] = True
+        assert torch.equal(rush[e], expected), (e, dist[e], rush[e])
+    assert everyone.all(-1).any(), "no env where every agent senses its whole team"
+    alone = ~obs["teammates", "mask"].any(-1)  # alone: round(0.4 * 1) = 0 rushers, it defends
+    assert not rush[alone].any()
+
+
 def test_the_attack_defend_script_beats_random_in_a_match(one_thread):
     make_env = lambda n: AttackDefendEnv(num_envs=n, seed=2, n_teams=2, n_agents=3)  # noqa: E731
     env = make_env(8)
@@ -142,6 +191,10 @@ def test_the_attack_defend_script_beats_random_in_a_match(one_thread):
         (lambda: ResourceHeuristic(avoid_radius=0), "avoid_radius must be > 0, got 0"),
         (lambda: ResourceHeuristic(keep_range=-1.0), "keep_range must be > 0 or None, got -1.0"),
         (lambda: AttackDefendHeuristic(rush=1.5), r"rush must be in \[0, 1\], got 1.5"),
+        (
+            lambda: AttackDefendHeuristic(roles="random"),
+            r"roles must be one of \('index', 'distance'\), got 'random'",
+        ),
         (lambda: ResourceHeuristic(preference=float("nan")), "preference must be a finite"),
         (lambda: ResourceHeuristic(ratio_floor=0.0), r"ratio_floor must lie in \(0, 1\], got 0"),
         (lambda: ResourceHeuristic(ratio_floor=1.5), r"ratio_floor must lie in \(0, 1\], got 1"),

@@ -13,4 +13,5 @@ std: 0.1  # scripted: the expert's standard deviation
 imitation_steps: 0  # expert-only minibatch steps after each update while alpha* < 1
 preference: 0.0  # scripted: != 0 makes the guide weight-aware (> 0 importance, < 0 Tchebycheff)
 ratio_floor: 0.001  # scripted: the smallest weight ratio the weight-aware script divides by
+roles: index  # scripted, attacker-defender: who rushes (index | distance: from each agent's observation)
 imitate: both  # what the expert term imitates: both (mu* and sigma*, Eq. (12)) or mean (mu* only)
