@@ -2,7 +2,9 @@
 
 T teams (groups ``team_0 .. team_{T-1}``) of n agents each live in the box [-1, 1]^dim. Team t
 owns a home region of radius ``home_radius`` around a centre ``d_t`` on the circle of radius
-``home_distance`` at angle ``2 pi t / T`` (z = 0 in 3-D), the same centres every episode. Agents
+``home_distance`` at angle ``2 pi t / T`` (z = 0 in 3-D), the same centres every episode
+(``random_seats=True``: at angle ``2 pi (t + k) / T``, ``k`` drawn per env at each reset, the
+teams' cyclic order kept; a training augmentation, matches play the fixed seats). Agents
 spawn uniformly in the cube of half-side ``spawn_extent`` around their own home centre (clamped to
 the box), at rest, all alive.
 
@@ -257,9 +259,16 @@ class AttackDefendScenario(Scenario):
         """Every agent's partial world ``[*B, T n]`` (world ``s n + i``: agent i of team s):
         itself, and the teammates and opponents it senses, alive at their sensed states; every
         other agent absent (``present`` and ``alive`` False, at the origin, at rest); the homes
-        are the scenario's fixed centres."""
+        are the scenario's fixed centres (refused with ``random_seats``: a vehicle's local state
+        does not say which seat its team has)."""
         batch = self.check_local_state(local_state, f"{type(self).__name__}.state_from_observation")
         c = self.config
+        if c.random_seats:
+            raise ValueError(
+                f"{type(self).__name__}.state_from_observation: random_seats=True moves the homes "
+                "every episode and the local state does not carry them; plan on a scenario with "
+                "random_seats=False (the fixed seats a match plays)"
+            )
         t, n, d = c.n_teams, c.n_agents, c.dim
         ls = torch.stack([local_state[g] for g in self.group_names], len(batch))  # [*B, T, n]
         own = ls["position"]
@@ -334,6 +343,10 @@ class AttackDefendScenario(Scenario):
         t, n, d = c.n_teams, c.n_agents, c.dim
         home = self._home.to(device).expand(*batch_shape, t, d).clone()  # [*B, T, d]
         noise = torch.rand(*batch_shape, t, n, d, generator=generator, device=device)
+        if c.random_seats:  # team t takes seat (t + k) % T, the same k for every team of an env
+            k = torch.randint(t, batch_shape, generator=generator, device=device)  # [*B]
+            seats = (torch.arange(t, device=device) + k.unsqueeze(-1)) % t  # [*B, T]
+            home = self._home.to(device)[seats]  # [*B, T, d]
         pos = (home.unsqueeze(-2) + (2.0 * noise - 1.0) * c.spawn_extent).clamp(-1.0, 1.0)
         return TensorDict(
             {

@@ -161,6 +161,10 @@ class AttackDefendConfig:
     home_distance: float = 0.7
     home_radius: float = 0.25
     spawn_extent: float = 0.15  # agents start uniform in a cube of this half-side around home
+    # every episode turns the teams round the circle by a random number of seats (team t owns
+    # the home at angle 2 pi (t + k) / T, k uniform per env; the cyclic order is kept), so a
+    # team trained in one seat against scripts meets every seat a rotated match gives it
+    random_seats: bool = False
     # reward constants (Appendix)
     rw_attack: float = 1.0  # rw_ik
     rw_defence: float = 1.0  # -rw_is

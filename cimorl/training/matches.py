@@ -360,8 +360,8 @@ def run_tournament(
                 f"{path} was trained on env {cfg.env.name!r}, {paths[0]} on "
                 f"{env_cfg.name!r}: every policy of a match must come from the same scenario"
             )
-    if "options" in env_cfg:  # trained against scripted teams: a match plays every team
-        for key in ("scripted_teams", "script"):
+    if "options" in env_cfg:  # training-only: a match plays every team, in the fixed seats
+        for key in ("scripted_teams", "script", "random_seats"):  # training-only options
             env_cfg.options.pop(key, None)
     options = dict(env_cfg.get("options", {}) or {})
     teams = int(options.get("n_teams", len(entries)))

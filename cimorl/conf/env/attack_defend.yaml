@@ -13,3 +13,6 @@ options:  # AttackDefendConfig fields
   # its arguments overridden by script, e.g. {rush: 0.8}): train against fixed opponents
   scripted_teams: 0
   script: null
+  # every episode turns the teams round the circle of homes by a random number of seats (the
+  # cyclic order kept): a team trained in one seat meets every seat a rotated match gives it
+  random_seats: false
