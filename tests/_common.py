@@ -68,6 +68,8 @@ TINY_RUNS = {
         "env.options.n_teams=3",
         "env.options.n_agents=2",
         "env.options.scripted_teams=2",
+        "env.options.random_seats=true",  # the learned team changes seats every episode
+        "algo.expert.roles=distance",
     ],
     # off-policy, discrete moves, one mixer per team
     "momix": ["algo=momix", "env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"],

@@ -167,6 +167,26 @@ def test_reset_layout():
     assert state["alive"].all() and (state["vel"] == 0).all() and (state["step_count"] == 0).all()
 
 
+def test_random_seats_turn_the_teams_round_the_homes_in_their_cyclic_order():
+    sc = AttackDefendScenario(AttackDefendConfig(random_seats=True))
+    state = sc.reset((64,), torch.Generator().manual_seed(0))
+    home = torch.tensor(HOME)
+    shifts = []
+    for e in range(64):  # team t sits in seat (t + k) % 4, one k per env
+        k = [s for s in range(4) if torch.allclose(state["home"][e], home.roll(-s, 0), atol=1e-6)]
+        assert len(k) == 1, state["home"][e]
+        shifts.append(k[0])
+    assert set(shifts) == {0, 1, 2, 3}
+    offset = state["pos"] - state["home"].unsqueeze(-2)  # agents spawn at their own new home
+    assert offset.abs().max() <= 0.15 + 1e-6
+    fixed = AttackDefendScenario(AttackDefendConfig()).reset((64,), torch.Generator())
+    torch.testing.assert_close(fixed["home"], home.expand(64, 4, 2), atol=1e-6, rtol=0)
+    env = AttackDefendEnv(num_envs=3, seed=0, random_seats=True)
+    check_env_specs(env, seed=0)
+    with pytest.raises(ValueError, match="random_seats=True moves the homes"):
+        env.scenario.state_from_observation(env.scenario.local_state(state[:2]))
+
+
 # ---------------------------------------------------------------------- rewards, hand-built
 def test_infiltration_rewards_the_right_attack_objective():
     sc = AttackDefendScenario(AttackDefendConfig(n_agents=2, sensing_radius=0.5))

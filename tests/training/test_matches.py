@@ -188,6 +188,22 @@ def test_a_policy_trained_against_scripted_teams_plays_the_full_game(tiny_checkp
         assert sum(r["policy"].startswith("cimorl_guided") for r in rows if r["team"] == team) == 1
 
 
+def test_matches_play_the_fixed_seats_whatever_the_training_env(
+    tiny_checkpoints, tmp_path, monkeypatch
+):
+    import cimorl.training.envs as envs
+    from cimorl.training.checkpoint import load_checkpoint
+
+    checkpoint = tiny_checkpoints["vs_scripted"]
+    assert load_checkpoint(checkpoint)["config"]["env"]["options"]["random_seats"] is True
+    seen, real = [], envs.make_env_factory
+    monkeypatch.setattr(envs, "make_env_factory", lambda cfg: seen.append(cfg) or real(cfg))
+    run_tournament(
+        [checkpoint, "scripted", "scripted"], tmp_path, episodes=1, max_steps=4, plots=False
+    )
+    assert seen and not any(c.options.get("random_seats", False) for c in seen)
+
+
 def test_cimorl_match_takes_scripted_entries_as_written(tmp_path, monkeypatch, capsys):
     from cimorl.apps.match import main, quote_options
 
