@@ -341,12 +341,13 @@ class AttackDefendScenario(Scenario):
         c = self.config
         batch_shape = torch.Size(batch_shape)
         t, n, d = c.n_teams, c.n_agents, c.dim
-        home = self._home.to(device).expand(*batch_shape, t, d).clone()  # [*B, T, d]
+        centres = self._home.to(device)  # [T, d]
         noise = torch.rand(*batch_shape, t, n, d, generator=generator, device=device)
         if c.random_seats:  # team t takes seat (t + k) % T, the same k for every team of an env
             k = torch.randint(t, batch_shape, generator=generator, device=device)  # [*B]
-            seats = (torch.arange(t, device=device) + k.unsqueeze(-1)) % t  # [*B, T]
-            home = self._home.to(device)[seats]  # [*B, T, d]
+            home = centres[(torch.arange(t, device=device) + k.unsqueeze(-1)) % t]  # [*B, T, d]
+        else:
+            home = centres.expand(*batch_shape, t, d).clone()  # [*B, T, d]
         pos = (home.unsqueeze(-2) + (2.0 * noise - 1.0) * c.spawn_extent).clamp(-1.0, 1.0)
         return TensorDict(
             {
