@@ -85,6 +85,7 @@ class ExperimentConfig:
     objective: str = MISSING  # the final metric the app returns (what a sweep maximises)
     compile: bool = False  # torch.compile the update's losses (forward and backward)
     threads: str = "auto"  # torch threads: auto (1 for minibatches < 1000, else torch's) | count
+    eval_background: str = "auto"  # evaluations in a forked process: auto | true | false
 
 
 @dataclass

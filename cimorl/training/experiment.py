@@ -15,6 +15,7 @@ import json
 import logging
 import shutil
 import signal
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ from cimorl._utils import derived_seed
 from cimorl.algorithms import get_algorithm
 from cimorl.envs import ScenarioEnv
 from cimorl.errors import ConfigError, Interrupted
+from cimorl.training.background import BackgroundTask, pick_background
 from cimorl.training.bounds import ReturnBounds, compute_bounds
 from cimorl.training.checkpoint import load_checkpoint, save_checkpoint
 from cimorl.training.collectors import EnvMaker, make_collector
@@ -126,7 +128,16 @@ class Experiment:
                 f"({algo_cfg.num_eval_weights}): the evaluation weights are the first points of w*"
             )
         self.resume_state = self._load_resume(x.resume) if x.resume else None
-        set_threads(x.threads, getattr(algo_cfg, "minibatch_size", None))
+        threads = set_threads(x.threads, getattr(algo_cfg, "minibatch_size", None))
+        #: whether evaluations run in a forked child while training goes on (same results)
+        self.background = pick_background(
+            x.eval_background,
+            device=x.device,
+            threads=threads,
+            in_process_collector=not self._multi_process,
+        )
+        #: the background evaluation in flight: its task, what takes its result, its iteration
+        self._task: tuple[BackgroundTask, Callable[[Any], None], int] | None = None
         seed_everything(cfg.seed)
         self.make_env = make_env_factory(e, x.device)
         self.base_env = self.make_env(e.num_envs, cfg.seed)
@@ -206,6 +217,8 @@ class Experiment:
             name=lg.name,
             notes=lg.notes,
         )
+        #: the training rows' logger (they wait while an evaluation of an earlier step is in flight)
+        self._train_log = LogTraining(self.logger, self.names)
         #: reference levels drawn as constant series beside the evaluation returns (raw units):
         #: the random policy, and the scenario's scripted controller where it has one
         bounds = self.evaluator.bounds
@@ -265,6 +278,11 @@ class Experiment:
                 replay.log_row(rows[frames], frames)
             if frames in evaluations:
                 self._evaluated(evaluations[frames], plots=False)
+        pending = state["run"].get("pending_evaluation")
+        if pending is not None and pending["iteration"] == self.state.iteration:
+            # saved while it ran in the background: the same networks give the same evaluation
+            self.state.evaluations.append(self.evaluate())
+            self._evaluated(self.state.evaluations[-1], plots=False)
 
     def generators(self) -> dict[str, torch.Generator]:
         """The env's and the algorithm's own generators (saved for an exact resume)."""
@@ -275,9 +293,20 @@ class Experiment:
         return gens
 
     def save_checkpoint(self, path: Path | None = None) -> Path:
-        """Everything needed to resume exactly (written to a temporary file, then renamed)."""
+        """Everything needed to resume exactly (written to a temporary file, then renamed).
+
+        An evaluation of this iteration still in the background is saved as
+        ``pending_evaluation`` (a resumed run evaluates the same networks again); one of an
+        earlier iteration is waited for.
+        """
+        pending = None
+        if self._task is not None and self._task[2] == self.state.iteration:
+            pending = {"iteration": self.state.iteration, "frames": self.state.frames}
+        else:
+            self.wait_background()
         run = {
             **self.state.state_dict(),
+            "pending_evaluation": pending,
             "bounds": self.evaluator.bounds.to_dict(),
             "final_bounds": self.final_evaluator.bounds.to_dict(),
             "final_eval_episodes": self.final_evaluator.episodes,
@@ -293,6 +322,46 @@ class Experiment:
                 "generators": {k: g.get_state() for k, g in self.generators().items()},
             },
         )
+
+    # ------------------------------------------------------------------ background
+    def submit(
+        self, fn: Callable[[], Any], on_result: Callable[[Any], None], *, iteration: int
+    ) -> None:
+        """``on_result(fn())`` for an evaluation of ``iteration``: in a forked child while the
+        run goes on (:attr:`background`), else now.
+
+        One child at a time: a new one first takes the last one's result. Training rows wait
+        until the result is in, so the loggers see every step in order.
+        """
+        if not self.background:
+            on_result(fn())
+            return
+        self.wait_background()
+        task = BackgroundTask(fn, f"the evaluation at iteration {iteration}")
+        self._task = (task, on_result, iteration)
+        self._train_log.hold()
+
+    def poll_background(self, state: LoopState | None = None) -> None:
+        """Take a finished background evaluation's result (an ``"iteration"`` hook)."""
+        if self._task is not None and not self._task[0].running:
+            self.wait_background()
+
+    def wait_background(self) -> None:
+        """Wait for the background evaluation in flight, if any, and take its result."""
+        if self._task is None:
+            return
+        task, on_result, _ = self._task
+        self._task = None
+        try:
+            on_result(task.result())
+        finally:
+            self._train_log.release()
+
+    def cancel_background(self) -> None:
+        """Stop the background evaluation in flight (the run is ending on an error)."""
+        if self._task is not None:
+            self._task[0].cancel()
+            self._task = None
 
     # ------------------------------------------------------------------ running
     def evaluate(self) -> dict[str, Any]:
@@ -358,18 +427,45 @@ class Experiment:
 
     def run(self) -> dict[str, Any]:
         """Train (or resume) to the budget; the summary (``{"stopped_at": n}`` after ``stop_after``)."""
-        x = self.cfg.experiment
-        if not self.state.evaluations:
-            self.state.evaluations.append(self.evaluate())
-            self._evaluated(self.state.evaluations[-1])
-        if self.final_evaluator is not self.evaluator and "initial" not in self.final_evaluations:
-            # the policy before any update, on the final evaluation's starts (kept for the end)
-            self.final_evaluations["initial"] = self.final_evaluator.evaluate(
-                self.algorithm, iteration=self.state.iteration, frames=self.state.frames
-            )
+        first = not self.state.evaluations
+        initial = (
+            self.final_evaluator is not self.evaluator and "initial" not in self.final_evaluations
+        )
+        if first or initial:  # the policy before any update (the final starts': kept for the end)
+            iteration, frames = self.state.iteration, self.state.frames
+
+            def evaluate_initial() -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+                return (
+                    self.evaluate() if first else None,
+                    self.final_evaluator.evaluate(
+                        self.algorithm, iteration=iteration, frames=frames
+                    )
+                    if initial
+                    else None,
+                )
+
+            self.submit(evaluate_initial, self._initial_evaluated, iteration=iteration)
         remaining = (self.total_iterations - self.state.iteration) * self.algorithm.frames_per_batch
-        if remaining <= 0:
-            return self.finish()
+        try:
+            return self._train(remaining) if remaining > 0 else self.finish()
+        except BaseException:
+            self.cancel_background()
+            raise
+
+    def _initial_evaluated(
+        self, results: tuple[dict[str, Any] | None, dict[str, Any] | None]
+    ) -> None:
+        """Record the initial policy's evaluations (during training and on the final starts)."""
+        during, on_final_starts = results
+        if during is not None:
+            self.state.evaluations.append(during)
+            self._evaluated(during)
+        if on_final_starts is not None:
+            self.final_evaluations["initial"] = on_final_starts
+
+    def _train(self, remaining: int) -> dict[str, Any]:
+        """The loop over ``remaining`` frames, then :meth:`finish`."""
+        x = self.cfg.experiment
         collector = self.collector(remaining)
         if self.resume_state is not None:
             set_rng_state(self.resume_state["rng"])
@@ -387,12 +483,18 @@ class Experiment:
         progress = ProgressBar(
             self.total_iterations, enabled=x.progress, start=self.state.iteration
         )
-        stop = StopAfter(x.stop_after, self.save_checkpoint)
+        stop = StopAfter(x.stop_after, self._save_final)
         interrupt = StopOnSignal()
         for op in (
-            LogTraining(self.logger, self.names),
+            self.poll_background,
+            self._train_log,
             EvaluateEvery(
-                self.evaluator, self.algorithm, x.eval_every, self.total_iterations, self._evaluated
+                self.evaluator,
+                self.algorithm,
+                x.eval_every,
+                self.total_iterations,
+                self._evaluated,
+                submit=self.submit,
             ),
             progress,
             CheckpointEvery(self.save_checkpoint, x.checkpoint_every),
@@ -409,7 +511,7 @@ class Experiment:
             raise
         if interrupt.received is not None:
             progress.close()
-            path = self.save_checkpoint()
+            path = self._save_final()
             close_logger(self.logger)
             name = signal.Signals(interrupt.received).name
             raise Interrupted(
@@ -425,6 +527,11 @@ class Experiment:
             return {"stopped_at": self.state.iteration}
         return self.finish(progress)
 
+    def _save_final(self) -> Path:
+        """The checkpoint of a run that stops here: every evaluation in it."""
+        self.wait_background()
+        return self.save_checkpoint()
+
     def finish(self, progress: ProgressBar | None = None) -> dict[str, Any]:
         """Final evaluation, metrics files, plots, checkpoint; returns the summary.
 
@@ -432,19 +539,23 @@ class Experiment:
         figures are the summary's.
         """
         state = self.state
+        self.wait_background()
         if state.evaluations[-1]["iteration"] != state.iteration:
-            state.evaluations.append(self.evaluate())
-            self._evaluated(state.evaluations[-1])
+            # in the background, beside the final evaluation on its own starts below
+            self.submit(self.evaluate, self._last_evaluated, iteration=state.iteration)
+        ev = self.final_evaluator
+        if ev is not self.evaluator:
+            self.final_evaluations["final"] = ev.evaluate(
+                self.algorithm, iteration=state.iteration, frames=state.frames
+            )
+        self.wait_background()
         if progress is not None:
             progress(state)
             progress.close()
-        ev = self.final_evaluator
         if ev is self.evaluator:  # the same starts: the first and last evaluations are the ends
             first, last = state.evaluations[0], state.evaluations[-1]
         else:
-            first = self.final_evaluations["initial"]
-            last = ev.evaluate(self.algorithm, iteration=state.iteration, frames=state.frames)
-            self.final_evaluations["final"] = last
+            first, last = self.final_evaluations["initial"], self.final_evaluations["final"]
         last["metrics"].setdefault("expected_utility_conditioned", self._conditioned(last))
         initial, final = self._rollout_metrics(first, ev), self._rollout_metrics(last, ev)
         cfg = self.cfg
@@ -516,6 +627,11 @@ class Experiment:
                 scripted["scripted_hypervolume"],
             )
         return summary
+
+    def _last_evaluated(self, evaluation: dict[str, Any]) -> None:
+        """Record the evaluation at the last iteration."""
+        self.state.evaluations.append(evaluation)
+        self._evaluated(evaluation)
 
     def _versus_scripted(
         self, evaluation: dict[str, Any], metrics: dict[str, Any]

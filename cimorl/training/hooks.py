@@ -28,6 +28,7 @@ __all__ = [
     "StopOnSignal",
     "evaluation_scalars",
     "log_evaluation",
+    "run_inline",
     "training_scalars",
 ]
 
@@ -102,21 +103,53 @@ def training_scalars(row: dict[str, float], names: Sequence[str]) -> dict[str, f
 
 
 class LogTraining:
-    """Logs the last row of diagnostics under ``train/`` at every iteration (one call per row)."""
+    """Logs the last row of diagnostics under ``train/`` at every iteration (one call per row).
+
+    While :meth:`hold` is on (an evaluation of an earlier step runs in the background), rows wait,
+    and :meth:`release` logs them after it: every logger sees its steps in order.
+    """
 
     def __init__(self, logger: Logger, names: Sequence[str]) -> None:
         self.logger, self.names = logger, list(names)
+        self._held: list[tuple[dict[str, float], int]] | None = None
 
     def __call__(self, state: LoopState) -> None:
-        self.log_row(state.history[-1], state.frames)
+        if self._held is not None:
+            self._held.append((state.history[-1], state.frames))
+        else:
+            self.log_row(state.history[-1], state.frames)
 
     def log_row(self, row: dict[str, float], frames: int) -> None:
         """One row of diagnostics (:func:`training_scalars`) at ``frames``."""
         self.logger.log_metrics(training_scalars(row, self.names), step=frames)
 
+    def hold(self) -> None:
+        """Keep the next rows until :meth:`release`."""
+        if self._held is None:
+            self._held = []
+
+    def release(self) -> None:
+        """Log the rows kept since :meth:`hold`, in order, and log the next ones at once."""
+        held, self._held = self._held or [], None
+        for row, frames in held:
+            self.log_row(row, frames)
+
+
+def run_inline(
+    fn: Callable[[], Any], on_result: Callable[[Any], None], *, iteration: int = 0
+) -> None:
+    """``on_result(fn())`` now: the serial form of a run's ``submit``."""
+    on_result(fn())
+
 
 class EvaluateEvery:
-    """Evaluates every ``every`` iterations (not at the last: the run's end evaluates)."""
+    """Evaluates every ``every`` iterations (not at the last: the run's end evaluates).
+
+    ``submit(fn, on_result, iteration=...)`` runs the evaluation ``fn`` and hands its result to
+    ``on_result``, which appends it to ``state.evaluations`` and calls ``on_result`` of this hook;
+    :func:`run_inline` by default, a run's background evaluation
+    (:class:`~cimorl.training.background.BackgroundTask`) where it has one.
+    """
 
     def __init__(
         self,
@@ -125,18 +158,24 @@ class EvaluateEvery:
         every: int,
         total_iterations: int,
         on_result: Callable[[dict[str, Any]], None],
+        submit: Callable[..., None] = run_inline,
     ) -> None:
         self.evaluator, self.algorithm = evaluator, algorithm
         self.every, self.total = every, total_iterations
-        self.on_result = on_result
+        self.on_result, self.submit = on_result, submit
 
     def __call__(self, state: LoopState) -> None:
         if self.every and state.iteration % self.every == 0 and state.iteration < self.total:
-            result = self.evaluator.evaluate(
-                self.algorithm, iteration=state.iteration, frames=state.frames
-            )
-            state.evaluations.append(result)
-            self.on_result(result)
+            iteration, frames = state.iteration, state.frames
+
+            def evaluate() -> dict[str, Any]:
+                return self.evaluator.evaluate(self.algorithm, iteration=iteration, frames=frames)
+
+            def record(result: dict[str, Any]) -> None:
+                state.evaluations.append(result)
+                self.on_result(result)
+
+            self.submit(evaluate, record, iteration=iteration)
 
 
 class CheckpointEvery:

@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from cimorl.algorithms import get_algorithm, to_config
 from cimorl.algorithms.config import ModelConfig, check_choice, check_range
 from cimorl.errors import ConfigError
+from cimorl.training.background import BACKGROUND_SETTINGS
 from cimorl.training.collectors import COLLECTORS
 from cimorl.training.config import EnvConfig, ExperimentConfig, LoggerConfig
 from cimorl.training.logging import WANDB_MODES
@@ -148,6 +149,12 @@ def validate_train_config(cfg: DictConfig) -> Any:
         _checked("experiment.stop_after", check_range, x.stop_after, 1)
     _checked("experiment.collector", check_choice, x.collector, COLLECTORS)
     _checked("experiment.eval_actions", check_choice, x.eval_actions, EVAL_ACTIONS)
+    _checked(
+        "experiment.eval_background",
+        check_choice,
+        str(x.eval_background).strip().lower(),
+        BACKGROUND_SETTINGS,
+    )
     validate_ref_point(x.ref_point)
     validate_device(x.device)
     logger = to_config(LoggerConfig, cfg.logger)

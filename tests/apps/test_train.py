@@ -22,6 +22,7 @@ from cimorl.training import (
     make_env_factory,
     train,
 )
+from cimorl.training.background import fork_available
 
 CONF = Path(__file__).resolve().parents[2] / "cimorl" / "conf"
 #: every algorithm option (a new YAML in conf/algo is covered without editing this file)
@@ -181,6 +182,94 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(algo, tmp_path):
     quiet = tmp_path / "quiet"
     train(make_cfg("experiment.total_frames=60", "experiment.eval_every=0", f"algo={algo}"), quiet)
     assert _rows(quiet) == _rows(full)
+
+
+#: evaluations at every iteration, and the initial policy's on the final starts too
+BACKGROUND_BUDGET = [
+    "experiment.total_frames=60",
+    "experiment.eval_every=1",
+    "experiment.final_eval_episodes=3",
+]
+
+
+def _scalars(run: Path) -> dict[str, str]:
+    """Every series the CSV logger wrote (its file's text: steps and values in order)."""
+    root = run / "logs"
+    return {
+        str(p.relative_to(root)): p.read_text()
+        for p in sorted(root.rglob("*.csv"))
+        if p.name != "time_s.csv"
+    }
+
+
+@pytest.mark.skipif(not fork_available(), reason="needs os.fork")
+def test_background_evaluations_are_the_serial_ones(tmp_path, monkeypatch):
+    import cimorl.training.experiment as experiment_module
+
+    started = []
+
+    class Counted(experiment_module.BackgroundTask):
+        def __init__(self, fn, name="background task"):
+            started.append(name)
+            super().__init__(fn, name)
+
+    monkeypatch.setattr(experiment_module, "BackgroundTask", Counted)
+    for setting in ("false", "true"):
+        train(
+            make_cfg(*BACKGROUND_BUDGET, f"experiment.eval_background={setting}"),
+            tmp_path / setting,
+        )
+    # the initial policy's two, iterations 1 and 2, the last iteration's beside the final one
+    assert started == [f"the evaluation at iteration {i}" for i in (0, 1, 2, 3)]
+    serial, background = (
+        json.loads((tmp_path / s / "metrics.json").read_text()) for s in ("false", "true")
+    )
+    for key in ("evaluations", "final_evaluations", "summary"):
+        assert serial[key] == background[key], key
+    assert _rows(tmp_path / "false") == _rows(tmp_path / "true")
+    # the loggers saw the same steps in the same order
+    series = _scalars(tmp_path / "false")
+    assert any("/eval/" in name for name in series)
+    assert series == _scalars(tmp_path / "true")
+
+
+def test_an_unknown_eval_background_is_refused_before_anything_is_built(tmp_path):
+    with pytest.raises(ConfigError, match=r"experiment\.eval_background.*sometimes"):
+        Experiment(make_cfg("experiment.eval_background=sometimes"), tmp_path)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not fork_available(), reason="needs os.fork")
+def test_a_checkpoint_saved_while_its_evaluation_ran_resumes_to_the_same_run(tmp_path, monkeypatch):
+    import torch
+
+    budget = [*BACKGROUND_BUDGET, "experiment.eval_background=true"]
+    train(make_cfg(*budget), tmp_path / "full")
+    experiment = Experiment(make_cfg(*budget), tmp_path / "part")
+    real_update = experiment.algorithm.update
+
+    def update(batch):
+        if experiment.state.iteration == 2:  # after iteration 1's checkpoint, before its result
+            raise RuntimeError("boom")
+        return real_update(batch)
+
+    monkeypatch.setattr(experiment.algorithm, "update", update)
+    with pytest.raises(RuntimeError, match="boom"):
+        experiment.run()
+    saved = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)["run"]
+    assert saved["pending_evaluation"] == {"iteration": 1, "frames": 20}
+    assert [e["iteration"] for e in saved["evaluations"]] == [0]
+    resume = f"experiment.resume={tmp_path / 'part' / 'checkpoint.pt'}"
+    train(make_cfg(*budget, resume), tmp_path / "resumed")
+    full, resumed = (
+        json.loads((tmp_path / r / "metrics.json").read_text()) for r in ("full", "resumed")
+    )
+    assert [e["returns"] for e in full["evaluations"]] == [
+        e["returns"] for e in resumed["evaluations"]
+    ]
+    assert full["final_evaluations"] == resumed["final_evaluations"]
+    assert _rows(tmp_path / "full") == _rows(tmp_path / "resumed")
 
 
 def test_the_final_evaluation_compares_initial_and_final_policies_on_its_own_starts(tmp_path):

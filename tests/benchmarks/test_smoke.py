@@ -71,6 +71,15 @@ SMOKE = {
         "--out",
         "{tmp}/run",
     ],
+    # one pair of tiny runs, the final evaluation on its own starts (run beside the last one)
+    "readme_job": [
+        "--pairs",
+        "1",
+        "--out",
+        "{tmp}/runs",
+        *TINY,
+        "experiment.final_eval_episodes=3",
+    ],
     # {tmp}: the test's temporary folder; TINY's sizes, two evaluations, a final one on 16 starts
     "quality_run": [
         "--frames",

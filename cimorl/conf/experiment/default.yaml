@@ -31,3 +31,7 @@ objective: expected_utility_conditioned
 compile: false
 # torch's threads: auto (1 for minibatches below 1000 samples, else torch's default) or a count
 threads: auto
+# evaluations in a forked child process on a snapshot of the run, while training goes on (the
+# same results; docs/training.md): auto (on for a CPU run whose threads leave a core free, where
+# os.fork is safe), true, false
+eval_background: auto
