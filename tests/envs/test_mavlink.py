@@ -365,8 +365,11 @@ def test_the_step_loop_keeps_its_rate_without_drift():
     assert env.events[-1]["event"] == "overrun" and env.events[-1]["missed"] >= 2
 
 
-def test_the_recorder_counts_every_flagged_step_and_logs_each_onset_once():
+def test_the_recorder_counts_every_flagged_step_and_logs_each_onset_once(monkeypatch):
     """A vehicle stale for 3 steps is 3 counts and one event; a new onset is a new event."""
+    from types import SimpleNamespace
+
+    from cimorl.envs import mavlink_safety
     from cimorl.envs.mavlink_safety import EventRecorder, TickClock
 
     recorder = EventRecorder(time.monotonic())
@@ -376,10 +379,14 @@ def test_the_recorder_counts_every_flagged_step_and_logs_each_onset_once():
     assert recorder.counters["stale"] == 4
     assert [(e["event"], e["vehicle"]) for e in recorder.events] == [("stale", 0), ("stale", 1)]
     assert recorder.events[0]["age"] == 0.5
+    # the clock on a fake time that sleeps exactly (a loaded machine wakes real sleeps late)
+    now = [100.0]
+    fake = SimpleNamespace(monotonic=lambda: now[0], sleep=lambda s: now.__setitem__(0, now[0] + s))
+    monkeypatch.setattr(mavlink_safety, "time", fake)
     clock = TickClock(0.01, recorder)
     overruns = [clock.wait() for _ in range(3)]
-    assert overruns[0] is False  # a new grid starts one period ahead (later ticks may be late)
-    assert len(clock.periods) == 2 and all(p > 0 for p in clock.periods)
+    assert overruns == [False, False, False]  # a new grid starts one period ahead
+    assert clock.periods == pytest.approx([0.01, 0.01])
 
 
 def test_the_clock_says_how_long_until_its_next_tick(monkeypatch):
