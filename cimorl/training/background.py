@@ -21,6 +21,7 @@ import signal
 import sys
 import tempfile
 import traceback
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -94,7 +95,13 @@ class BackgroundTask:
         self._result: tuple[str, Any] | None = None
         sys.stdout.flush()
         sys.stderr.flush()
-        self.pid = os.fork()
+        with warnings.catch_warnings():
+            # Python >= 3.12 warns on forking a process with threads (a progress bar's monitor,
+            # wandb's): the child touches none of their locks, it computes and writes a file
+            warnings.filterwarnings(
+                "ignore", "This process .* is multi-threaded", DeprecationWarning
+            )
+            self.pid = os.fork()
         if self.pid == 0:  # the child: compute, write, leave without the parent's exit hooks
             code = 0
             try:
