@@ -351,9 +351,16 @@ class Experiment:
         if self._task is None:
             return
         task, on_result, _ = self._task
+        try:
+            result = task.result()
+        except BaseException:  # it failed, or a second Ctrl-C came while waiting: stop it
+            task.cancel()
+            self._task = None
+            self._train_log.release()
+            raise
         self._task = None
         try:
-            on_result(task.result())
+            on_result(result)
         finally:
             self._train_log.release()
 

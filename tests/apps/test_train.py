@@ -233,6 +233,28 @@ def test_background_evaluations_are_the_serial_ones(tmp_path, monkeypatch):
     assert series == _scalars(tmp_path / "true")
 
 
+@pytest.mark.skipif(not fork_available(), reason="needs os.fork")
+def test_a_background_evaluation_that_fails_fails_the_run_with_its_traceback(tmp_path, monkeypatch):
+    import torch
+
+    from cimorl.training.background import BackgroundError
+    from cimorl.training.evaluator import Evaluator
+
+    real = Evaluator.evaluate
+
+    def evaluate(self, algorithm, *, iteration, frames):
+        if iteration == 1:
+            raise ValueError("the evaluation env broke")
+        return real(self, algorithm, iteration=iteration, frames=frames)
+
+    monkeypatch.setattr(Evaluator, "evaluate", evaluate)  # the forked child has it too
+    budget = [*BACKGROUND_BUDGET, "experiment.eval_background=true"]
+    with pytest.raises(BackgroundError, match=r"iteration 1 failed(.|\n)*the evaluation env broke"):
+        train(make_cfg(*budget), tmp_path)
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["run"]
+    assert saved["iteration"] >= 1  # the checkpoints before the failure are kept
+
+
 def test_an_unknown_eval_background_is_refused_before_anything_is_built(tmp_path):
     with pytest.raises(ConfigError, match=r"experiment\.eval_background.*sometimes"):
         Experiment(make_cfg("experiment.eval_background=sometimes"), tmp_path)
