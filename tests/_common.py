@@ -25,6 +25,9 @@ TINY = [
     "experiment.checkpoint_every=1",
     # matplotlib is most of a tiny run's time: the tests that look at the figures turn them on
     "experiment.plots=false",
+    # a fork costs more than a tiny evaluation, and pytest -n 2 fills both cores: the tests of
+    # background evaluations turn it on (tests/apps/test_train.py)
+    "experiment.eval_background=false",
 ]
 #: attacker-defender at its smallest: 2 teams of 2
 SMALL_TEAMS = ["env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"]
