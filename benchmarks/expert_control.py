@@ -1,18 +1,26 @@
 """What does the expert itself earn? A checkpoint's policy against an expert acting on it.
 
-Loads a ``cimorl-train`` checkpoint and rolls out, from the run's own evaluation starts and
-weights (the first ``--weights`` points of w*, weights fixed per episode, deterministic actions):
+Loads a ``cimorl-train`` checkpoint and rolls out, from the run's evaluation seed and the first
+``--weights`` points of its w* (``--starts`` initial states per weight, weights fixed per
+episode, deterministic actions):
 
 * the checkpoint's policy (its Gaussian's mean), and
 * an expert (``--kind mppi|monts``, ``--samples`` x ``--horizon``) planning with that policy, its
   critic and its archive at every step and acting with its own mean (``ExpertActor``).
 
 It prints each objective's normalised return (mean over the weights; 0 is the random policy, 1
-the best), the expected utility and the hypervolume of both, and their wall time. If the expert
-does not beat the policy it learns from, its targets cannot lift the policy either: this is the
-first check of "does the expert help".
+the scenario's upper bound), the EU over the front, the EU of the conditioned policy (each
+weight's own returns), the hypervolume and the wall time of both, beside the scenario's
+scripted controller on the same starts. If the expert does not beat the policy it learns from,
+its targets cannot lift the policy either: this is the first check of "does the expert help".
 
-Run ``python benchmarks/expert_control.py --checkpoint outputs/.../checkpoint.pt [--kind mppi]``.
+The starts depend on the number of envs (``weights x starts``), so the returns are normalised
+with bounds measured on these starts: the run's own final bounds when ``--weights`` and
+``--starts`` are its final evaluation's (the policy's row then repeats the run's final
+evaluation), else :func:`~cimorl.training.bounds.compute_bounds` here.
+
+Run ``python benchmarks/expert_control.py --checkpoint outputs/.../checkpoint.pt [--kind mppi]
+[--weights 32 --starts 16]``.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--samples", type=int, default=16)
     parser.add_argument("--horizon", type=int, default=5)
     parser.add_argument("--weights", type=int, default=8, help="evaluation weights (of w*)")
+    parser.add_argument("--starts", type=int, default=1, help="initial states per weight")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -40,7 +49,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from cimorl.algorithms.expert import ExpertConfig, build_expert
     from cimorl.experts import ExpertActor
     from cimorl.training import load_checkpoint, load_policy
-    from cimorl.training.bounds import ReturnBounds
+    from cimorl.training.bounds import ReturnBounds, compute_bounds
     from cimorl.training.envs import make_env_factory
     from cimorl.training.evaluator import Evaluator
     from cimorl.training.report import objective_names
@@ -52,13 +61,28 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     probe = make_env(1, x.eval_seed)
     algorithm = load_policy(state, probe)
     weights = algorithm.archive.weights[: args.weights].clone()
+    run = state["run"]
+    if (args.weights, args.starts) == (x.eval_weights, run.get("final_eval_episodes")):
+        bounds, bounds_source = ReturnBounds.from_dict(run["final_bounds"]), "the run's final"
+    elif (args.weights, args.starts) == (x.eval_weights, x.eval_episodes):
+        bounds, bounds_source = ReturnBounds.from_dict(run["bounds"]), "the run's"
+    else:
+        bounds_source = "measured here"
+        bounds = compute_bounds(
+            make_env,
+            max_steps=cfg.env.max_steps,
+            seed=x.eval_seed,
+            episodes=args.starts,
+            gamma=cfg.algo.gamma,
+            copies=args.weights,
+        )
     evaluator = Evaluator(
         make_env,
         weights,
-        ReturnBounds.from_dict(state["run"]["bounds"]),
+        bounds,
         max_steps=cfg.env.max_steps,
         seed=x.eval_seed,
-        episodes=1,
+        episodes=args.starts,
         rho=cfg.algo.rho,
         gamma=cfg.algo.gamma,
     )
@@ -84,25 +108,46 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         torch.manual_seed(0)
         with torch.no_grad():
             rollout = evaluator.rollout(actor, weights)
-        returns = rollout["returns"].double().cpu().numpy()  # [W, K]
-        metrics = evaluator.metrics(returns)
-        out[name] = {
-            "normalised_mean": evaluator.bounds.normalise(returns).mean(0).tolist(),
-            "expected_utility": metrics["expected_utility"],
-            "hypervolume": metrics["hypervolume"],
-            "wall_s": time.perf_counter() - start,
-        }
+        out[name] = _scores(evaluator, rollout["returns"], weights, time.perf_counter() - start)
+    if bounds.scripted is not None:  # the script's mean return: one point, whatever the weight
+        script = torch.as_tensor(bounds.scripted).expand(weights.shape[0], -1)
+        out["scripted"] = _scores(evaluator, script, weights, None)
     names = objective_names(probe, len(next(iter(out.values()))["normalised_mean"]))
-    print(f"{cfg.algo.name} checkpoint at {state['run']['frames']} frames, {args.weights} weights:")
-    print("| acting | " + " | ".join(names) + " | EU | HV | wall s |")
-    print("|---" * (len(names) + 4) + "|")
+    print(
+        f"{cfg.algo.name} checkpoint at {run['frames']} frames, {args.weights} weights x "
+        f"{args.starts} starts (bounds: {bounds_source}):"
+    )
+    print(
+        "| acting | " + " | ".join(names) + " | EU over the front | EU conditioned | HV | wall s |"
+    )
+    print("|---" * (len(names) + 5) + "|")
     for name, r in out.items():
         cells = [f"{v:.3f}" for v in r["normalised_mean"]]
-        cells += [f"{r['expected_utility']:.4f}", f"{r['hypervolume']:.3g}", f"{r['wall_s']:.1f}"]
+        cells += [f"{r['expected_utility']:.4f}", f"{r['expected_utility_conditioned']:.4f}"]
+        cells += [f"{r['hypervolume']:.3g}", "—" if r["wall_s"] is None else f"{r['wall_s']:.1f}"]
         print(f"| {name} | " + " | ".join(cells) + " |")
-    gain = np.subtract(*(np.asarray(r["normalised_mean"]) for r in reversed(out.values())))
+    policy, expert = (np.asarray(out[k]["normalised_mean"]) for k in actors)
+    gain = expert - policy
     print("expert minus policy, per objective:", np.round(gain, 3).tolist())
     return out
+
+
+def _scores(evaluator: Any, returns: torch.Tensor, weights: torch.Tensor, wall: float | None):
+    """Normalised means, both EUs and the HV of raw returns ``[W, K]`` at ``weights``."""
+    from cimorl.training.report import conditioned_utility
+
+    raw = returns.double().cpu().numpy()
+    normalised = evaluator.bounds.normalise(raw)
+    metrics = evaluator.metrics(raw)
+    return {
+        "normalised_mean": normalised.mean(0).tolist(),
+        "expected_utility": metrics["expected_utility"],
+        "expected_utility_conditioned": conditioned_utility(
+            normalised, weights.cpu().numpy(), evaluator.rho
+        ),
+        "hypervolume": metrics["hypervolume"],
+        "wall_s": wall,
+    }
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -66,6 +67,9 @@ class ModelConfig:
     # deepsets (the paper's encoders) | lean (one layer per set and objective); a default, so
     # checkpoints written before the choice existed rebuild the encoder they were trained with
     encoder: str = "deepsets"
+    # keyword arguments of the scenario's encoder class (e.g. {intruders: true} for the
+    # attacker-defender encoder; null: none); a default, so older checkpoints rebuild without it
+    encoder_options: Any = None  # a mapping (Any: Hydra sets a dict over null)
     weights: dict[str, Any] = field(default_factory=dict)  # OpinionDynamicsWeights kwargs
     # the policy mean: absolute (a point of the box, the paper) | relative (own position + offset)
     action_reference: str = "absolute"
@@ -79,6 +83,11 @@ class ModelConfig:
         check_choice("model.normalisation", self.normalisation, ("minmax", "softmax"))
         check_choice("model.conditioning", self.conditioning, ("concat", "scale"))
         check_choice("model.encoder", self.encoder, ("deepsets", "lean"))
+        if self.encoder_options is not None and not isinstance(self.encoder_options, Mapping):
+            raise ValueError(
+                "model.encoder_options must be a mapping of the encoder's keyword arguments "
+                f"(e.g. {{intruders: true}}) or null, got {self.encoder_options!r}"
+            )
         check_choice("model.action_reference", self.action_reference, ("absolute", "relative"))
         check_range("model.action_reach", self.action_reach, 0.0, low_open=True)
         check_range("model.init_scale", self.init_scale, 0.0, low_open=True)

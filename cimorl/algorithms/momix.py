@@ -174,6 +174,7 @@ class MOMIX(Algorithm):
             embed_dim=c.mixing_embed_dim,
             share_parameters=model.share_parameters,
             encoder_kind=model.encoder,
+            encoder_options=dict(model.encoder_options or {}),
         )
         ks = {m.num_objectives for m in self.modules.values()}
         if len(ks) != 1:

@@ -188,6 +188,7 @@ class PPOAlgorithm(Algorithm):
             conditioning=model.conditioning,
             head_kwargs=model.head_kwargs(),
             encoder_kind=model.encoder,
+            encoder_options=dict(model.encoder_options or {}),
         )
         k = {m.num_objectives for m in self.modules.values()}
         if len(k) != 1:

@@ -325,6 +325,7 @@ def make_modules(
     conditioning: str = "scale",
     head_kwargs: dict[str, Any] | None = None,
     encoder_kind: str = "deepsets",
+    encoder_options: dict[str, Any] | None = None,
 ) -> dict[str, CIMORLModules]:
     """CIMORL modules for every group of ``env`` (an untransformed env: its specs give every size).
 
@@ -348,6 +349,9 @@ def make_modules(
             a ``position`` leaf in every group's observation.
         encoder_kind: ``"deepsets"`` or ``"lean"`` (``model.encoder``, :func:`encoder_variant`
             of the encoder class).
+        encoder_options: keyword arguments of the encoder class (``model.encoder_options``,
+            e.g. :class:`~cimorl.modules.AttackDefendEncoder`'s ``intruders``); one it does not
+            take is a ``ValueError`` naming those it does.
 
     Examples:
         >>> from cimorl.envs import AttackDefendEnv
@@ -366,7 +370,12 @@ def make_modules(
         first = built.get(signature) if share_parameters else None
         out[group] = make_cimorl_modules(
             lambda g=group: cls.for_env(
-                env, g, features=features, hidden=hidden, normalisation=normalisation
+                env,
+                g,
+                features=features,
+                hidden=hidden,
+                normalisation=normalisation,
+                **(encoder_options or {}),
             ),
             n_agents=action_spec.shape[-2],
             num_objectives=env.full_reward_spec[group, "reward"].shape[-1],

@@ -17,10 +17,11 @@ objectives): the encoder scales to other numbers of consumers or teams without n
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -40,6 +41,7 @@ __all__ = [
     "LeanResourceEncoder",
     "ObjectiveHead",
     "ResourceEncoder",
+    "build_encoder",
     "mlp",
     "normalise_embedding",
 ]
@@ -80,6 +82,30 @@ def normalise_embedding(raw: torch.Tensor, kind: Normalisation = "minmax") -> to
     low = raw.amin(-1, keepdim=True)
     span = raw.amax(-1, keepdim=True) - low
     return (raw - low) / span.clamp_min(1e-6)
+
+
+def build_encoder(cls: type, *args: Any, **options: Any) -> nn.Module:
+    """``cls(*args, **options)``, with an option ``cls`` does not take named in a ``ValueError``.
+
+    ``options`` are ``model.encoder_options``: keyword arguments of one scenario's encoder (an
+    attacker-defender option given to the resource encoder is a mistake worth naming).
+    """
+    try:
+        return cls(*args, **options)
+    except TypeError as err:
+        known = sorted(
+            {
+                name
+                for klass in cls.__mro__
+                if "__init__" in vars(klass)
+                for name, p in inspect.signature(vars(klass)["__init__"]).parameters.items()
+                if p.kind is inspect.Parameter.KEYWORD_ONLY
+            }
+        )
+        raise ValueError(
+            f"model.encoder_options {sorted(options)}: {cls.__name__} refused them ({err}); its "
+            f"options are {known}"
+        ) from None
 
 
 class DeepSet(nn.Module):
@@ -267,10 +293,16 @@ class _ObjectiveEncoder(nn.Module):
         features: int = 32,
         hidden: Sequence[int] = (32, 32),
         normalisation: Normalisation = "minmax",
+        **options: Any,
     ) -> _ObjectiveEncoder:
-        """This encoder for ``group`` of ``env``: the spatial dim is the action's size."""
+        """This encoder for ``group`` of ``env``: the spatial dim is the action's size.
+
+        ``options`` are the encoder's own keyword arguments (``model.encoder_options``, e.g.
+        :class:`AttackDefendEncoder`'s ``intruders``); one it does not take is a ``ValueError``
+        naming the options it does take.
+        """
         dim = env.full_action_spec[group, "action"].shape[-1]
-        return cls(dim, features, hidden, normalisation)
+        return build_encoder(cls, dim, features, hidden, normalisation, **options)
 
     def _finish(
         self, parts: list[tuple[torch.Tensor, torch.Tensor]]
@@ -392,6 +424,7 @@ class _Lean:
         normalisation: Normalisation = "minmax",
         *,
         set_features: int = 16,
+        **options: Any,
     ) -> None:
         super().__init__(
             dim,
@@ -402,6 +435,7 @@ class _Lean:
             set_hidden=(),
             head_hidden=(),
             readout=False,
+            **options,
         )
 
 
@@ -431,6 +465,13 @@ class AttackDefendEncoder(_ObjectiveEncoder):
     * defence: ``Φ_all`` over every visible opponent, then ``g_defend([p_i - ds_s, Φ_all, v_i,
       p_i, Φ_s])`` with the own home ``ds_s`` (the last entry of ``safe_areas/rel_pos``).
 
+    With ``intruders=True`` (a departure from the Appendix, off by default) each element of
+    ``Φ_all``'s set is ``[p_i - p_j, p_j - ds_s]``: the opponent's offset from the own home
+    besides its offset from the agent (``p_j - ds_s = (p_i - ds_s) - (p_i - p_j)``, from the same
+    observation). The Appendix's elements carry ``p_i - p_j`` alone, so which opponents are
+    *inside the home* is lost in the sum and the defence head cannot single out the intruder to
+    chase (docs/attack_defend.md, "What the defence sees").
+
     Args:
         dim: spatial dimension.
         features: F.
@@ -440,6 +481,8 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         set_hidden, head_hidden: hidden sizes of the sets' φ1/φ2 and of the objectives' ``g``
             (default ``hidden``).
         readout: ``False`` drops every φ2 (:class:`DeepSet`).
+        intruders: the defence set's elements also carry each opponent's offset from the own
+            home (above).
     """
 
     observation_keys = (
@@ -463,15 +506,19 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         set_hidden: Sequence[int] | None = None,
         head_hidden: Sequence[int] | None = None,
         readout: bool = True,
+        intruders: bool = False,
     ) -> None:
         super().__init__(normalisation)
+        if not isinstance(intruders, bool):
+            raise ValueError(f"intruders must be true or false, got {intruders!r}")
         f = features
         fs = f if set_features is None else set_features  # the sets' Φ size
         sh = hidden if set_hidden is None else set_hidden
         hh = hidden if head_hidden is None else head_hidden
+        self.intruders = intruders
         self.teammates = DeepSet(dim, fs, sh, readout)
         self.opponent_team = DeepSet(dim, fs, sh, readout)
-        self.all_opponents = DeepSet(dim, fs, sh, readout)
+        self.all_opponents = DeepSet((2 if intruders else 1) * dim, fs, sh, readout)
         self.attack = ObjectiveHead(dim + fs + 2 * dim + fs, f, hh)
         self.defend = ObjectiveHead(dim + fs + 2 * dim + fs, f, hh)
 
@@ -488,7 +535,10 @@ class AttackDefendEncoder(_ObjectiveEncoder):
         m = opp_rel.shape[-3]
         phi_s = self.teammates(mate_rel, mate_mask)  # [*B, n, Fs]
         phi_m = self.opponent_team(opp_rel, opp_mask)  # [*B, n, T-1, Fs]
-        phi_all = self.all_opponents(opp_rel.flatten(-3, -2), opp_mask.flatten(-2))  # [*B, n, Fs]
+        every = opp_rel.flatten(-3, -2)  # [*B, n, (T-1) n, d]: p_i - p_j
+        if self.intruders:  # and p_j - ds_s, each opponent's offset from the own home
+            every = torch.cat([every, safe_rel[..., m, :].unsqueeze(-2) - every], -1)
+        phi_all = self.all_opponents(every, opp_mask.flatten(-2))  # [*B, n, Fs]
         own = torch.cat([velocity, position, phi_s], -1)  # [*B, n, 2d + Fs]
         # g_attack([p_i - ds_m, Φ_m, own]) for every opponent m, own multiplied once
         attack = self.attack(torch.cat([safe_rel[..., :m, :], phi_m], -1), own)
@@ -557,17 +607,22 @@ class FlatEncoder(_ObjectiveEncoder):
         features: int = 32,
         hidden: Sequence[int] = (32, 32),
         normalisation: Normalisation = "minmax",
+        **options: Any,
     ) -> FlatEncoder:
-        """The flat encoder of ``group`` sized from ``env``'s observation and reward specs."""
+        """The flat encoder of ``group`` sized from ``env``'s observation and reward specs
+        (``options``: as :meth:`_ObjectiveEncoder.for_env`; the flat encoder takes none)."""
         spec = env.full_observation_spec[group, "observation"]
         num_objectives = env.full_reward_spec[group, "reward"].shape[-1]
         prefix = len(env.full_observation_spec[group].shape)  # [*B, N]
         if not isinstance(spec, Composite):
-            return cls(spec.shape[-1], num_objectives, features, hidden, normalisation)
+            return build_encoder(
+                cls, spec.shape[-1], num_objectives, features, hidden, normalisation, **options
+            )
         keys = [k for k in spec.keys(True, True)]
         shapes = [spec[k].shape[prefix:] for k in keys]
         size = sum(math.prod(s) for s in shapes)
-        return cls(
+        return build_encoder(
+            cls,
             size,
             num_objectives,
             features,
@@ -575,6 +630,7 @@ class FlatEncoder(_ObjectiveEncoder):
             normalisation,
             leaf_dims=[len(s) for s in shapes],
             observation_keys=keys,
+            **options,
         )
 
     def forward(self, *leaves: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

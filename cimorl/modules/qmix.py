@@ -239,13 +239,15 @@ def make_momix_modules(
     embed_dim: int = 32,
     share_parameters: bool = True,
     encoder_kind: str = "deepsets",
+    encoder_options: dict[str, Any] | None = None,
 ) -> dict[str, MOMixModules]:
     """MO-MIX modules for every group of ``env`` (untransformed: its specs size every network).
 
     The agent networks use the scenario's encoder (:func:`~cimorl.modules.encoder_class`); groups
     with the same observation, action and reward sizes share them when ``share_parameters``. Each
     group has its own mixer (its team's value decomposition). ``encoder_kind`` is
-    ``model.encoder`` (``"deepsets"`` or ``"lean"``).
+    ``model.encoder`` (``"deepsets"`` or ``"lean"``), ``encoder_options`` the encoder's own
+    keyword arguments (``model.encoder_options``).
     """
     from cimorl.modules.builders import _group_signature
 
@@ -262,7 +264,12 @@ def make_momix_modules(
             encoder, head = built[signature]
         else:
             encoder = cls.for_env(
-                env, g, features=features, hidden=hidden, normalisation=normalisation
+                env,
+                g,
+                features=features,
+                hidden=hidden,
+                normalisation=normalisation,
+                **(encoder_options or {}),
             )
             head = VectorQHead(k, features, num_actions, hidden, conditioning)
             built[signature] = (encoder, head)

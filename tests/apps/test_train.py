@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from _common import TINY, make_cfg, tiered
+from _common import SMALL_TEAMS, TINY, make_cfg, tiered
 from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
+from cimorl.algorithms.config import ModelConfig
 from cimorl.errors import ConfigError
 from cimorl.training import (
     Experiment,
@@ -116,6 +117,29 @@ def test_attack_defend_runs_with_one_shared_policy(algo, tmp_path):
     )
     summary = train(cfg, tmp_path)
     check_run(tmp_path, summary)
+
+
+@pytest.mark.parametrize("algo", ["cimorl", "momix"])
+def test_encoder_options_train_and_come_back_with_the_checkpoint(algo, tmp_path):
+    import torch
+
+    from cimorl.training import load_policy
+
+    cfg = make_cfg(
+        "env=attack_defend",
+        f"algo={algo}",
+        *SMALL_TEAMS[1:],
+        "model.encoder_options={intruders: true}",
+    )
+    check_run(tmp_path, train(cfg, tmp_path))
+    algorithm = load_policy(tmp_path / "checkpoint.pt")
+    modules = next(iter(algorithm.modules.values()))
+    nets = [v for v in vars(modules).values() if isinstance(v, torch.nn.Module)]
+    encoders = [m for net in nets for m in net.modules() if hasattr(m, "intruders")]
+    assert encoders and all(e.intruders for e in encoders)  # rebuilt as trained
+    with pytest.raises(ValueError, match="encoder_options must be a mapping"):
+        ModelConfig(features=8, hidden=[8], normalisation="minmax", share_parameters=True,
+                    conditioning="scale", encoder_options=[1])  # fmt: skip
 
 
 def test_pettingzoo_path_trains_through_the_wrapper(tmp_path):

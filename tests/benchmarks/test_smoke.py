@@ -39,6 +39,8 @@ SMOKE = {
         "{ckpt}",
         "--weights",
         "2",
+        "--starts",
+        "2",
         "--samples",
         "2",
         "--horizon",
@@ -185,6 +187,8 @@ def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
 def test_expert_control_compares_policy_and_expert(tiny_checkpoints, capsys):
     args = [a.format(ckpt=tiny_checkpoints["default"]) for a in SMOKE["expert_control"]]
     out = _load("expert_control").main(args)
-    assert set(out) == {"policy", "expert (mppi)"}
+    assert set(out) == {"policy", "expert (mppi)", "scripted"}  # the script on the same starts
     assert len(out["policy"]["normalised_mean"]) == 6
+    for row in out.values():  # the conditioned policy's EU is never above the front's
+        assert row["expected_utility_conditioned"] <= row["expected_utility"] + 1e-12
     assert "expert minus policy" in capsys.readouterr().out

@@ -194,9 +194,10 @@ def _attack_inputs(gen: torch.Generator, batch=4, n=3, teams=3, d=2):
 
 
 @KINDS
-def test_attack_defend_encoder_masks_and_permutations(kind):
+@pytest.mark.parametrize("intruders", [False, True])
+def test_attack_defend_encoder_masks_and_permutations(kind, intruders):
     torch.manual_seed(0)
-    enc = ATTACK[kind](dim=2, features=16)
+    enc = ATTACK[kind](dim=2, features=16, intruders=intruders)
     vel, pos, safe, m_rel, m_mask, o_rel, o_mask = _attack_inputs(torch.Generator().manual_seed(0))
     features, xi = enc(vel, pos, safe, m_rel, m_mask, o_rel, o_mask)
     assert features.shape == (4, 3, 3, 16) and xi.shape == (4, 3, 3)
@@ -217,6 +218,55 @@ def test_attack_defend_encoder_masks_and_permutations(kind):
     teams = enc(vel, pos, safe_swapped, m_rel, m_mask, o_rel[..., swap, :, :], o_mask[..., swap, :])
     order = torch.tensor([1, 0, 2])
     assert torch.allclose(teams[0], features[..., order, :], atol=1e-5)
+
+
+@KINDS
+def test_the_intruders_defence_set_sees_where_each_opponent_is_from_home(kind):
+    """With ``intruders`` each defence-set element is [p_i - p_j, p_j - ds_s]: moving the home
+    while every p_i - p_j stays changes the defence features (the Appendix's set cannot see it:
+    its defence row changes only through the p_i - ds_s column), and the set's φ1 reads exactly
+    the opponent's offset from the home."""
+    torch.manual_seed(0)
+    args = _attack_inputs(torch.Generator().manual_seed(1))
+    vel, pos, safe, m_rel, m_mask, o_rel, o_mask = args
+    moved = safe.clone()
+    moved[..., -1, :] += 0.3  # the own home moves; the agents and opponents do not
+    plain = ATTACK[kind](dim=2, features=16)
+    seen = ATTACK[kind](dim=2, features=16, intruders=True)
+    m = o_rel.shape[-3]
+    for enc, sees in ((plain, False), (seen, True)):
+        phi = []
+        hook = enc.all_opponents.register_forward_hook(lambda _m, _i, out, p=phi: p.append(out))
+        enc(vel, pos, safe, m_rel, m_mask, o_rel, o_mask)
+        enc(vel, pos, moved, m_rel, m_mask, o_rel, o_mask)
+        hook.remove()
+        assert torch.equal(phi[0], phi[1]) is not sees  # only the intruders set moves with it
+    # its elements: the offset from the agent, then from the home, p_j - ds_s
+    inputs = []
+    hook = seen.all_opponents.phi1.register_forward_hook(lambda _m, i, _o: inputs.append(i[0]))
+    seen(vel, pos, safe, m_rel, m_mask, o_rel, o_mask)
+    hook.remove()
+    x = inputs[0].reshape(*o_mask.shape[:2], -1, 4)  # [B, n, (T-1) n, 2d]
+    opp_pos = pos[..., None, None, :] - o_rel  # p_j
+    home = pos - safe[..., m, :]  # ds_s
+    from_home = (opp_pos - home[..., None, None, :]).flatten(-3, -2)
+    assert torch.allclose(x[..., :2], o_rel.flatten(-3, -2))
+    assert torch.allclose(x[..., 2:], from_home, atol=1e-6)
+
+
+def test_encoder_options_reach_the_encoder_and_unknown_ones_are_named():
+    from cimorl.envs import AttackDefendEnv, ResourceAssignmentEnv
+    from cimorl.modules import make_modules
+
+    env = AttackDefendEnv(num_envs=2, seed=0, n_teams=2, n_agents=2)
+    for kind in ("deepsets", "lean"):
+        modules = make_modules(env, encoder_kind=kind, encoder_options={"intruders": True})
+        encoder = modules["team_0"].encoder.module
+        assert encoder.intruders and encoder.all_opponents.phi1[0].in_features == 4
+    with pytest.raises(ValueError, match=r"ResourceEncoder refused.*options are \[.*readout"):
+        make_modules(ResourceAssignmentEnv(num_envs=2, seed=0), encoder_options={"intruders": 1})
+    with pytest.raises(ValueError, match="intruders must be true or false"):
+        AttackDefendEncoder(intruders="yes")
 
 
 def _double(x: torch.Tensor) -> torch.Tensor:

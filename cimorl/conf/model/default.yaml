@@ -8,6 +8,10 @@ normalisation: minmax
 # objective) or lean (one Linear + tanh per set element and per objective: 15-23x fewer FLOPs,
 # ~3x less time per sample; docs/architecture.md, docs/benchmarks.md "Encoders")
 encoder: deepsets
+# keyword arguments of the scenario's encoder class, e.g. {intruders: true}: the attacker-defender
+# encoder's defence set also sees each opponent's offset from the own home (a departure from the
+# Appendix; docs/attack_defend.md, "What the defence sees")
+encoder_options: null  # null: none
 share_parameters: true
 # how the actor and the critic take their weights: concat appends w to the objective features; scale also
 # multiplies objective k's features by K w_k (modules/policy.py). With concat the 300k-frame
