@@ -286,8 +286,12 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         count = 1 + mask.sum(-1, keepdim=True)  # itself and the teammates it senses
         return farther < torch.round(self.rush * count)  # round half to even, as round()
 
-    def _act(self, obs: TensorDictBase) -> torch.Tensor:
-        """Position references ``[*B, n, d]`` of one team from its observation."""
+    #: the roles of :meth:`roles_of`, by their index
+    ROLE_NAMES = ("rush", "chase", "hold")
+
+    def _targets(self, obs: TensorDictBase) -> tuple[torch.Tensor, ...]:
+        """``(rushers [*B, n, 1], chasing [*B, n, 1], rush target, chase target, home)`` of one
+        team, the targets ``[*B, n, d]`` (before collision avoidance)."""
         position = obs["position"]  # [*B, n, d]
         areas = obs["safe_areas", "rel_pos"]  # [*B, n, T, d]: opponents' homes first, own last
         home = position - areas[..., -1, :]
@@ -303,7 +307,20 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         chase = opp_pos.gather(
             -2, nearest.unsqueeze(-1).expand(*nearest.shape, opp_pos.shape[-1])
         ).squeeze(-2)
-        defend = torch.where(torch.isfinite(nearest_dist), chase, home)
+        return rushers, torch.isfinite(nearest_dist), target_home, chase, home
+
+    def roles_of(self, obs: TensorDictBase) -> torch.Tensor:
+        """Each agent's role this step, ``[*B, n]`` indices of :attr:`ROLE_NAMES`: it rushes,
+        chases an intruder (a defender with a sensed opponent near home) or holds home."""
+        rushers, chasing = self._targets(obs)[:2]
+        role = torch.where(chasing, 1, 2)  # [*B, n, 1]
+        return torch.where(rushers, 0, role).squeeze(-1)
+
+    def _act(self, obs: TensorDictBase) -> torch.Tensor:
+        """Position references ``[*B, n, d]`` of one team from its observation."""
+        position = obs["position"]  # [*B, n, d]
+        rushers, chasing, target_home, chase, home = self._targets(obs)
+        defend = torch.where(chasing, chase, home)
         reference = torch.where(rushers, target_home, defend)
         reference = _avoid(
             position,

@@ -46,6 +46,8 @@ SMOKE = {
         "--horizon",
         "1",
     ],
+    # {ckpt}: the tiny guided run against scripted teams (test_guide_fit_splits_by_role)
+    "guide_fit": ["--checkpoint", "{ckpt}", "--envs", "2", "--steps", "8"],
     # nargs="+" options first, then one-value options, then the overrides
     "expert_comparison": [
         "--algos",
@@ -96,7 +98,9 @@ SMOKE = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(set(SMOKE) - {"quality_run", "expert_control"}))
+@pytest.mark.parametrize(
+    "name", sorted(set(SMOKE) - {"quality_run", "expert_control", "guide_fit"})
+)
 def test_benchmark_runs(name, capsys, tmp_path, tiny_checkpoints):
     import torch
 
@@ -192,3 +196,15 @@ def test_expert_control_compares_policy_and_expert(tiny_checkpoints, capsys):
     for row in out.values():  # the conditioned policy's EU is never above the front's
         assert row["expected_utility_conditioned"] <= row["expected_utility"] + 1e-12
     assert "expert minus policy" in capsys.readouterr().out
+
+
+def test_guide_fit_splits_by_role(tiny_checkpoints, capsys):
+    args = [a.format(ckpt=tiny_checkpoints["vs_scripted"]) for a in SMOKE["guide_fit"]]
+    out = _load("guide_fit").main(args)
+    assert out and {k.split("/")[0] for k in out} == {"team_0"}  # the learned team only
+    assert sum(r["share"] for r in out.values()) == pytest.approx(1.0)  # of its alive steps
+    for r in out.values():
+        assert r["distance_median"] >= 0 and 0 <= r["angle_median_deg"] <= 180
+    assert "| team_0 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="not guided by the attacker-defender script"):
+        _load("guide_fit").main(["--checkpoint", str(tiny_checkpoints["default"])])

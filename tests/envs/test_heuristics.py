@@ -174,6 +174,35 @@ def test_distance_roles_send_the_agents_farthest_from_home_and_keep_the_share(on
     assert not rush[alone].any()
 
 
+def test_roles_name_what_each_agent_is_sent_to(one_thread):
+    env = AttackDefendEnv(num_envs=16, seed=5, n_teams=2, n_agents=4)
+    group = env.scenario.group_names[0]
+    script = AttackDefendHeuristic(
+        env.scenario.group_names, rush=0.5, roles="distance", avoid_radius=1e-6
+    )
+    td = env.rollout(60, script)  # the agents meet: chases, holds and rushes all occur
+    obs = td[group, "observation"]
+    roles = script.roles_of(obs)  # [E, S, n]
+    action = td[group, "action"]
+    position = obs["position"]
+    areas = obs["safe_areas", "rel_pos"]
+    rush_target = (position - areas[..., 0, :]).clamp(-1, 1)
+    home = (position - areas[..., -1, :]).clamp(-1, 1)
+    opponents = position[..., None, None, :] - obs["opponents", "rel_pos"]  # [E, S, n, T-1, m, d]
+    at_opponent = (opponents.clamp(-1, 1) - action[..., None, None, :]).norm(dim=-1) < 1e-5
+    sensed = at_opponent & obs["opponents", "mask"]
+    close = (obs["teammates", "rel_pos"].norm(dim=-1) < 1e-6) & obs["teammates", "mask"]
+    free = ~close.any(-1)  # no teammate within the (tiny) avoid radius: the target is the action
+    for index, name in enumerate(AttackDefendHeuristic.ROLE_NAMES):
+        chosen = (roles == index) & free
+        assert chosen.any(), f"no agent-step in role {name!r}"
+        target = {"rush": rush_target, "hold": home}.get(name)
+        if target is None:  # a chaser flies at one of the opponents it senses
+            assert sensed.flatten(-2).any(-1)[chosen].all()
+        else:
+            assert torch.allclose(action[chosen], target[chosen], atol=1e-5)
+
+
 def test_the_attack_defend_script_beats_random_in_a_match(one_thread):
     make_env = lambda n: AttackDefendEnv(num_envs=n, seed=2, n_teams=2, n_agents=3)  # noqa: E731
     env = make_env(8)
