@@ -468,9 +468,9 @@ class AttackDefendEncoder(_ObjectiveEncoder):
     With ``intruders=True`` (a departure from the Appendix, off by default) each element of
     ``Φ_all``'s set is ``[p_i - p_j, p_j - ds_s]``: the opponent's offset from the own home
     besides its offset from the agent (``p_j - ds_s = (p_i - ds_s) - (p_i - p_j)``, from the same
-    observation). The Appendix's elements carry ``p_i - p_j`` alone, so which opponents are
-    *inside the home* is lost in the sum and the defence head cannot single out the intruder to
-    chase (docs/attack_defend.md, "What the defence sees").
+    observation). The Appendix's elements carry ``p_i - p_j`` alone, which leaves whether an
+    opponent is *inside the home* to the sum's φ2 and the head; offline, both forms fit the
+    scripted guide's chase equally well (docs/attack_defend.md, "What the defence sees").
 
     Args:
         dim: spatial dimension.
