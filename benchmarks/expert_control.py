@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from cimorl.algorithms.expert import ExpertConfig, build_expert
     from cimorl.experts import ExpertActor
     from cimorl.training import load_checkpoint, load_policy
-    from cimorl.training.bounds import ReturnBounds, compute_bounds
+    from cimorl.training.bounds import compute_bounds
+    from cimorl.training.checkpoint_eval import run_bounds
     from cimorl.training.envs import make_env_factory
     from cimorl.training.evaluator import Evaluator
     from cimorl.training.report import objective_names
@@ -62,11 +63,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     algorithm = load_policy(state, probe)
     weights = algorithm.archive.weights[: args.weights].clone()
     run = state["run"]
-    if (args.weights, args.starts) == (x.eval_weights, run.get("final_eval_episodes")):
-        bounds, bounds_source = ReturnBounds.from_dict(run["final_bounds"]), "the run's final"
-    elif (args.weights, args.starts) == (x.eval_weights, x.eval_episodes):
-        bounds, bounds_source = ReturnBounds.from_dict(run["bounds"]), "the run's"
-    else:
+    bounds = run_bounds(state, cfg, x.eval_seed, args.weights, args.starts)
+    bounds_source = "the run's"
+    if bounds is None:  # other starts than the run's evaluations: measured on these
         bounds_source = "measured here"
         bounds = compute_bounds(
             make_env,

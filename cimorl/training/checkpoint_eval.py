@@ -31,7 +31,7 @@ from cimorl.training.evaluator import Evaluator
 from cimorl.training.report import conditioned_utility, objective_names, to_jsonable
 from cimorl.training.validation import validate_device, validate_ref_point
 
-__all__ = ["FILES", "evaluate_checkpoint", "evaluate_scripted", "evaluation_weights"]
+__all__ = ["FILES", "evaluate_checkpoint", "evaluate_scripted", "evaluation_weights", "run_bounds"]
 
 #: the files written into the output dir, by what they show
 FILES = {
@@ -71,14 +71,15 @@ def evaluation_weights(num_objectives: int, count: int, *, seed: int = 0, size: 
     return uniform_simplex(size, num_objectives, gen)[:count].clone()
 
 
-def _run_bounds(
+def run_bounds(
     state: dict[str, Any], saved: Any, seed: int, weights: int, episodes: int
 ) -> ReturnBounds | None:
     """The checkpoint's bounds measured on these starts, if it has them (else ``None``).
 
     A run measures its bounds on ``eval_seed`` with ``W x episodes`` envs: the curves' on
     ``eval_episodes``, the final evaluation's on ``final_eval_episodes`` (older checkpoints: the
-    former only).
+    former only). ``state`` is the checkpoint, ``saved`` its config (``state["config"]`` as an
+    OmegaConf), ``seed``/``weights``/``episodes`` the starts asked for.
     """
     x, run = saved.experiment, state["run"]
     if (seed, weights) != (x.eval_seed, x.eval_weights):
@@ -198,7 +199,7 @@ def evaluate_checkpoint(
             f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
             "(the evaluation weights are the first points of w*)"
         )
-    bounds = _run_bounds(state, saved, x.eval_seed, x.eval_weights, x.eval_episodes)
+    bounds = run_bounds(state, saved, x.eval_seed, x.eval_weights, x.eval_episodes)
     bounds_source = "the run's, measured on the same starts"
     if bounds is None:  # other starts: the random and scripted levels of these starts
         bounds = compute_bounds(
