@@ -49,8 +49,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from cimorl.algorithms.expert import ExpertConfig, build_expert
     from cimorl.experts import ExpertActor
     from cimorl.training import load_checkpoint, load_policy
-    from cimorl.training.bounds import compute_bounds
-    from cimorl.training.checkpoint_eval import run_bounds
+    from cimorl.training.checkpoint_eval import bounds_on_starts
     from cimorl.training.envs import make_env_factory
     from cimorl.training.evaluator import Evaluator
     from cimorl.training.report import objective_names
@@ -63,18 +62,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     algorithm = load_policy(state, probe)
     weights = algorithm.archive.weights[: args.weights].clone()
     run = state["run"]
-    bounds = run_bounds(state, cfg, x.eval_seed, args.weights, args.starts)
-    bounds_source = "the run's"
-    if bounds is None:  # other starts than the run's evaluations: measured on these
-        bounds_source = "measured here"
-        bounds = compute_bounds(
-            make_env,
-            max_steps=cfg.env.max_steps,
-            seed=x.eval_seed,
-            episodes=args.starts,
-            gamma=cfg.algo.gamma,
-            copies=args.weights,
-        )
+    bounds, the_runs = bounds_on_starts(
+        state, cfg, make_env, x.eval_seed, args.weights, args.starts
+    )
+    bounds_source = "the run's" if the_runs else "measured here"
     evaluator = Evaluator(
         make_env,
         weights,

@@ -31,7 +31,14 @@ from cimorl.training.evaluator import Evaluator
 from cimorl.training.report import conditioned_utility, objective_names, to_jsonable
 from cimorl.training.validation import validate_device, validate_ref_point
 
-__all__ = ["FILES", "evaluate_checkpoint", "evaluate_scripted", "evaluation_weights", "run_bounds"]
+__all__ = [
+    "FILES",
+    "bounds_on_starts",
+    "evaluate_checkpoint",
+    "evaluate_scripted",
+    "evaluation_weights",
+    "run_bounds",
+]
 
 #: the files written into the output dir, by what they show
 FILES = {
@@ -89,6 +96,27 @@ def run_bounds(
     if episodes == x.eval_episodes:
         return ReturnBounds.from_dict(run["bounds"])
     return None
+
+
+def bounds_on_starts(
+    state: dict[str, Any], saved: Any, make_env: Any, seed: int, weights: int, episodes: int
+) -> tuple[ReturnBounds, bool]:
+    """The bounds of ``weights x episodes`` starts from ``seed``: the run's own when it measured
+    them (:func:`run_bounds`), else the random and scripted levels measured here
+    (:func:`~cimorl.training.bounds.compute_bounds` on ``make_env``); and whether they are the
+    run's."""
+    bounds = run_bounds(state, saved, seed, weights, episodes)
+    if bounds is not None:
+        return bounds, True
+    measured = compute_bounds(
+        make_env,
+        max_steps=saved.env.max_steps,
+        seed=seed,
+        episodes=episodes,
+        gamma=saved.algo.gamma,
+        copies=weights,
+    )
+    return measured, False
 
 
 def _stability(algorithm: Any, make_env: Any, cfg: Any) -> dict[str, Any]:
@@ -199,18 +227,14 @@ def evaluate_checkpoint(
             f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
             "(the evaluation weights are the first points of w*)"
         )
-    bounds = run_bounds(state, saved, x.eval_seed, x.eval_weights, x.eval_episodes)
-    bounds_source = "the run's, measured on the same starts"
-    if bounds is None:  # other starts: the random and scripted levels of these starts
-        bounds = compute_bounds(
-            make_env,
-            max_steps=cfg.env.max_steps,
-            seed=x.eval_seed,
-            episodes=x.eval_episodes,
-            gamma=cfg.algo.gamma,
-            copies=x.eval_weights,
-        )
-        bounds_source = "measured on this evaluation's starts (other than the run's)"
+    bounds, the_runs = bounds_on_starts(  # the run's own config: what it measured on
+        state, saved, make_env, x.eval_seed, x.eval_weights, x.eval_episodes
+    )
+    bounds_source = (
+        "the run's, measured on the same starts"
+        if the_runs
+        else "measured on this evaluation's starts (other than the run's)"
+    )
     evaluator = Evaluator(
         make_env,
         algorithm.archive.weights[: x.eval_weights].clone(),
