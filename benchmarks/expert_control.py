@@ -61,7 +61,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     probe = make_env(1, x.eval_seed)
     algorithm = load_policy(state, probe)
     weights = algorithm.archive.weights[: args.weights].clone()
-    run = state["run"]
     bounds, the_runs = bounds_on_starts(
         state, cfg, make_env, x.eval_seed, args.weights, args.starts
     )
@@ -104,7 +103,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out["scripted"] = _scores(evaluator, script, weights, None)
     names = objective_names(probe, len(next(iter(out.values()))["normalised_mean"]))
     print(
-        f"{cfg.algo.name} checkpoint at {run['frames']} frames, {args.weights} weights x "
+        f"{cfg.algo.name} checkpoint at {state['run']['frames']} frames, {args.weights} weights x "
         f"{args.starts} starts (bounds: {bounds_source}):"
     )
     print(

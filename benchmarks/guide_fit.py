@@ -90,14 +90,14 @@ def _by_role(
     alive: torch.Tensor,
 ) -> dict[str, dict[str, Any]]:
     """Per role: share of the alive agent-steps, distance and move angle of ``loc`` to ``target``."""
+    from cimorl.envs.heuristics import AttackDefendHeuristic
+
     alive = alive.reshape(roles.shape).bool()
     mine, theirs = loc - position, target - position
     cos = (mine * theirs).sum(-1) / (mine.norm(dim=-1) * theirs.norm(dim=-1)).clamp_min(1e-9)
     angle = torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0)))
     distance = (loc - target).norm(dim=-1)
     out = {}
-    from cimorl.envs.heuristics import AttackDefendHeuristic
-
     for index, name in enumerate(AttackDefendHeuristic.ROLE_NAMES):
         chosen = alive & (roles == index)
         if not chosen.any():

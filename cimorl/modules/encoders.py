@@ -93,6 +93,8 @@ def build_encoder(cls: type, *args: Any, **options: Any) -> nn.Module:
     try:
         return cls(*args, **options)
     except TypeError as err:
+        if not options:  # not about an option: a genuine error of the constructor
+            raise
         known = sorted(
             {
                 name
