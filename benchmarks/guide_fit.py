@@ -10,7 +10,13 @@ between the policy's position reference and the guide's, and the angle between t
 destroy radius, whatever the distance. (A holder at home is told to stay where it is, so its
 angle says little: read its distance.)
 
-Run ``python benchmarks/guide_fit.py --checkpoint outputs/.../checkpoint.pt [--envs 32]``.
+``--states guide`` lets the guide fly the learned team instead (the policy still runs, so its
+weights evolve as in a flight) and compares on the guide's own states: a fit that is good there
+and poor on the policy's states is a shift of the visited states, not a network that cannot
+express the guide.
+
+Run ``python benchmarks/guide_fit.py --checkpoint outputs/.../checkpoint.pt [--envs 32]
+[--states policy|guide]``.
 """
 
 from __future__ import annotations
@@ -28,11 +34,22 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("--steps", type=int, default=None, help="default: the env's max_steps")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--states",
+        choices=("policy", "guide"),
+        default="policy",
+        help="who flies the learned team in the rollout: its policy's mean, or the guide",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     from omegaconf import OmegaConf
-    from tensordict.nn import InteractionType, set_interaction_type
+    from tensordict.nn import (
+        InteractionType,
+        TensorDictModule,
+        TensorDictSequential,
+        set_interaction_type,
+    )
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
     from cimorl.envs.heuristics import AttackDefendHeuristic
@@ -52,9 +69,18 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         )
     steps = int(args.steps or cfg.env.max_steps)
     primers = [m.primer() for m in algorithm.modules.values()]  # the weight ODE's states
+    policy = algorithm.policy
+    if args.states == "guide":  # the policy runs (its weights evolve), then the guide acts
+        policy = TensorDictSequential(
+            policy,
+            *(
+                TensorDictModule(guide._act, [(g, "observation")], [(g, "action")])
+                for g in algorithm.modules
+            ),
+        )
     with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
         td = TransformedEnv(env, Compose(InitTracker(), *primers)).rollout(
-            steps, algorithm.policy, break_when_any_done=False
+            steps, policy, break_when_any_done=False
         )
         flat = td.reshape(-1)
         out: dict[str, dict[str, float]] = {}
@@ -66,7 +92,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             out.update(_by_role(group, guide.roles_of(obs), loc, target, obs["position"], alive))
     print(
         f"{cfg.algo.name} checkpoint at {state['run']['frames']} frames, {args.envs} envs x "
-        f"{steps} steps (env seed {args.seed}), policy's mean against its guide:"
+        f"{steps} steps (env seed {args.seed}), on the {args.states}'s states, policy's mean "
+        "against its guide:"
     )
     print(
         "| group | role | share of alive agent-steps | distance, median | angle, median | > 45° |"

@@ -206,5 +206,9 @@ def test_guide_fit_splits_by_role(tiny_checkpoints, capsys):
     for r in out.values():
         assert r["distance_median"] >= 0 and 0 <= r["angle_median_deg"] <= 180
     assert "| team_0 |" in capsys.readouterr().out
+    # --states guide: the guide flies the team, so other states are visited than the policy's
+    on_guide = _load("guide_fit").main([*args, "--states", "guide"])
+    assert sum(r["share"] for r in on_guide.values()) == pytest.approx(1.0)
+    assert on_guide != out and "on the guide's states" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="not guided by the attacker-defender script"):
         _load("guide_fit").main(["--checkpoint", str(tiny_checkpoints["default"])])
