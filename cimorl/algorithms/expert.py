@@ -26,7 +26,7 @@ from cimorl.envs.heuristics import ROLES
 from cimorl.errors import ConfigError
 from cimorl.experts import ExpertPolicy, Planner, ScriptedExpert
 from cimorl.experts.factory import make_planner
-from cimorl.objectives.ppo_terms import IMITATE, expert_distance, focus_weights, masked_reduce
+from cimorl.objectives.ppo_terms import IMITATE, expert_distance, masked_reduce
 
 __all__ = [
     "CIMORLExpert",
@@ -67,10 +67,6 @@ class ExpertConfig:
     # what the expert term imitates: both (mu* and sigma*, Eq. (12)) or mean (mu* only: the
     # policy's sigma is left to PPO and the entropy bonus, not pulled to the expert's spread)
     imitate: str = "both"
-    # the exponent that tilts the imitation (loss_expert and the DAgger steps) toward the
-    # agent-steps it fits worst: 0 the plain mean of Eq. (12), 1 each weighted by its own
-    # distance (focus_weights; for rare states, e.g. attacker-defender's chasers)
-    imitation_focus: float = 0.0
 
     def check(self) -> None:
         """A ``ValueError`` naming the first bad field (called by the algorithm's config: the
@@ -82,7 +78,6 @@ class ExpertConfig:
         check_choice("algo.expert.roles", self.roles, ROLES)
         check_range("algo.expert.imitation_steps", self.imitation_steps, 0)
         check_choice("algo.expert.imitate", self.imitate, IMITATE)
-        check_range("algo.expert.imitation_focus", self.imitation_focus, 0.0)
         check_range("algo.expert.samples", self.samples, 1)
         check_range("algo.expert.horizon", self.horizon, 1)
         check_range("algo.expert.temperature", self.temperature, 0.0, low_open=True)
@@ -167,10 +162,8 @@ class ExpertTrained:
         self.expert = build_expert(c.expert, env, self.modules, self.archive, c.gamma, c.name)
 
     def loss_kwargs(self) -> dict[str, Any]:
-        """The base loss options, and what the expert term imitates and how it weighs its samples
-        (``algo.expert.imitate``, ``algo.expert.imitation_focus``)."""
-        e = self.config.expert
-        return {**super().loss_kwargs(), "imitate": e.imitate, "imitation_focus": e.imitation_focus}
+        """The base loss options, and what the expert term imitates (``algo.expert.imitate``)."""
+        return {**super().loss_kwargs(), "imitate": self.config.expert.imitate}
 
     def prepare(self, batch: TensorDictBase) -> TensorDictBase:
         """The base algorithm's preparation, then the expert's Gaussian for every frame."""
@@ -197,8 +190,7 @@ class ExpertTrained:
     def imitate(self, batch: TensorDictBase, steps: int, scale: float = 1.0) -> float:
         """``steps`` minibatch steps of ``scale * expert_coeff * E[||mu* - mu||^2 + ||sigma* -
         sigma||^2]`` (Eq. (12)'s expert term alone; ``algo.expert.imitate=mean``: the first
-        norm only; ``algo.expert.imitation_focus``: weighed by ``focus_weights``) on ``batch``'s
-        frames; the mean loss."""
+        norm only) on ``batch``'s frames; the mean loss."""
         c = self.config
         # what the steps read, selected once (indexing every key of the batch per step cost
         # more than the step's optimiser); the actor's loc and scale without sampling an action
@@ -230,8 +222,6 @@ class ExpertTrained:
                     c.expert.imitate,
                 )  # [M, N]
                 mask = minibatch.get(keys.agent_mask, None)
-                if c.expert.imitation_focus:
-                    distance = distance * focus_weights(distance, c.expert.imitation_focus, mask)
                 loss = loss + masked_reduce(distance, "mean", mask)
             loss = scale * c.expert_coeff * loss
             self.optimiser.zero_grad(set_to_none=True)

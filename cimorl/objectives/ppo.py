@@ -35,7 +35,6 @@ from cimorl.objectives.ppo_terms import (
     CriticLossType,
     critic_distance,
     expert_distance,
-    focus_weights,
     masked_reduce,
     policy_entropy,
 )
@@ -104,9 +103,6 @@ class MultiObjectivePPOLoss(LossModule):
         reduction: ``"mean"`` or ``"sum"`` over the batch and the agents.
         imitate: what ``loss_expert`` imitates: ``"both"`` (the expert's mean and standard
             deviation, Eq. (12)) or ``"mean"`` (the policy's σ left to PPO and the entropy).
-        imitation_focus: the exponent of :func:`~cimorl.objectives.ppo_terms.focus_weights`
-            on ``loss_expert``'s samples: 0 (default) the plain mean of Eq. (12), > 0 weighs
-            each agent-step by its own distance to the expert (the rare states it misses).
 
     Examples:
         A new scalarisation is one hook (here: PPO on the team advantage of objective 0):
@@ -174,7 +170,6 @@ class MultiObjectivePPOLoss(LossModule):
         loss_critic_type: CriticLossType = "l2",
         reduction: str = "mean",
         imitate: str = "both",
-        imitation_focus: float = 0.0,
     ) -> None:
         if not hasattr(actor_network, "get_dist"):
             raise ValueError(
@@ -189,8 +184,6 @@ class MultiObjectivePPOLoss(LossModule):
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
         if imitate not in IMITATE:
             raise ValueError(f"imitate must be one of {list(IMITATE)}, got {imitate!r}")
-        if not imitation_focus >= 0:
-            raise ValueError(f"imitation_focus must be >= 0, got {imitation_focus}")
         if not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon}")
         if use_expert not in (None, True, False):
@@ -205,7 +198,6 @@ class MultiObjectivePPOLoss(LossModule):
         self.loss_critic_type = loss_critic_type
         self.reduction = reduction
         self.imitate = imitate
-        self.imitation_focus = float(imitation_focus)
         try:
             device = next(actor_network.parameters()).device
         except StopIteration:
@@ -498,8 +490,6 @@ class MultiObjectivePPOLoss(LossModule):
             imitation = expert_distance(  # [*B, N]
                 expert_loc, expert_scale, loc, scale, self.imitate
             )
-            if self.imitation_focus:
-                imitation = imitation * focus_weights(imitation, self.imitation_focus, mask)
             out.set(
                 "loss_expert",
                 self.expert_coeff * (1.0 - self.alpha) * self._reduce(imitation, mask),

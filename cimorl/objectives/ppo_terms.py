@@ -21,7 +21,6 @@ __all__ = [
     "CriticLossType",
     "critic_distance",
     "expert_distance",
-    "focus_weights",
     "masked_reduce",
     "policy_entropy",
 ]
@@ -87,29 +86,6 @@ def expert_distance(
     if imitate == "mean":
         return imitation
     return imitation + distance_loss(expert_scale.detach(), scale, "l2").sum(-1)
-
-
-def focus_weights(distance: Tensor, focus: float, mask: Tensor | None = None) -> Tensor:
-    """``(d / mean(d))^focus`` per sample, detached: weights that tilt an imitation toward the
-    samples it fits worst, at the mean's scale (``focus=0``: ones, the plain mean).
-
-    A rare state the imitation misses (an attacker-defender chaser: 12-22 % of the agent-steps)
-    weighs as little in the plain mean as it is frequent; ``focus=1`` weighs each sample by its
-    own error, so ``mean(w * d)`` is ``mean(d^2) / mean(d)``. The mean is over the unmasked
-    samples, so a dead agent's distance moves nobody's weight.
-
-    Args:
-        distance: the per-sample distances ``[*B, N]`` (:func:`expert_distance`), >= 0.
-        focus: the exponent, >= 0.
-        mask: optional bool tensor of ``distance``'s shape.
-    """
-    if not focus >= 0:
-        raise ValueError(f"focus must be >= 0, got {focus}")
-    d = distance.detach()
-    if focus == 0:
-        return d.new_ones(d.shape)
-    scale = masked_reduce(d, "mean", mask).clamp_min(1e-12)
-    return (d / scale).pow(focus)
 
 
 def policy_entropy(dist: Distribution) -> Tensor:

@@ -11,7 +11,6 @@ from cimorl._utils import scenario_of
 from cimorl.algorithms import CIMORLExpert, MOMAPPOExpert
 from cimorl.errors import ConfigError
 from cimorl.experts import MOMPPI, MONTS, ScriptedExpert
-from cimorl.objectives.ppo_terms import expert_distance
 
 KINDS = {
     "cimorl_mppi": (CIMORLExpert, MOMPPI),
@@ -293,50 +292,3 @@ def test_imitating_the_mean_only_leaves_the_policys_sigma_to_ppo():
         assert moved[0].abs().sum() > 0 and (moved[1].abs().sum() > 0) == pulls_sigma, imitate
     with pytest.raises(ConfigError, match=r"algo\.expert\.imitate"):
         build("algo=cimorl_guided", "algo.expert.imitate=sigma")
-
-
-def test_imitation_focus_weighs_the_agent_steps_the_policy_misses_most():
-    """``algo.expert.imitation_focus=1``: ``loss_expert`` is ``mean(d^2) / mean(d)`` of the
-    imitation distances (0: their mean), and the DAgger steps fit a rare far target closer than
-    the plain mean does, from the same start and minibatches."""
-    runs = {}
-    for focus in (0.0, 1.0):
-        torch.manual_seed(0)
-        _, env, algo = build(
-            "algo=cimorl_guided",
-            "algo.expert.imitation_steps=2",
-            f"algo.expert.imitation_focus={focus}",
-        )
-        algo.losses["agents"].set_alpha(0.5)
-        batch = collect(env, algo)
-        with torch.no_grad():
-            algo.prepare(batch)
-        # a rare target far from the script's: one agent-step in ten
-        rare = (
-            torch.rand(
-                batch["agents", "expert_loc"].shape[:-1], generator=torch.Generator().manual_seed(1)
-            )
-            < 0.1
-        )
-        batch["agents", "expert_loc"][rare] = 0.9
-        with torch.no_grad():
-            acted = algo.modules["agents"].acting(batch.clone())
-            d = expert_distance(
-                batch["agents", "expert_loc"],
-                batch["agents", "expert_scale"],
-                acted["agents", "loc"],
-                acted["agents", "scale"],
-            )
-            loss = algo.losses["agents"](batch.reshape(-1))["loss_expert"]
-        expected = d.pow(2).mean() / d.mean() if focus else d.mean()
-        torch.testing.assert_close(loss, 0.5 * expected)
-        torch.manual_seed(2)
-        algo.imitate(batch, 30)
-        with torch.no_grad():
-            acted = algo.modules["agents"].acting(batch.clone())
-        runs[focus] = float(
-            (acted["agents", "loc"] - batch["agents", "expert_loc"])[rare].pow(2).mean()
-        )
-    assert runs[1.0] < 0.9 * runs[0.0], runs
-    with pytest.raises(ConfigError, match=r"algo\.expert\.imitation_focus"):
-        build("algo=cimorl_guided", "algo.expert.imitation_focus=-0.5")

@@ -12,7 +12,6 @@ from cimorl.objectives.ppo_keys import PPOKeys, group_defaults
 from cimorl.objectives.ppo_terms import (
     critic_distance,
     expert_distance,
-    focus_weights,
     masked_reduce,
     policy_entropy,
 )
@@ -59,28 +58,6 @@ def test_the_per_sample_terms_sum_over_the_feature_dim_and_reach_only_the_actor(
     pred, target = torch.zeros(2, 3, 4), torch.full((2, 3, 4), 2.0)
     torch.testing.assert_close(critic_distance(pred, target, "l2"), torch.full((2, 3), 16.0))
     torch.testing.assert_close(critic_distance(pred, target, "l1"), torch.full((2, 3), 8.0))
-
-
-def test_focus_weights_tilt_the_mean_toward_the_worst_fitted_samples():
-    g = torch.Generator().manual_seed(0)
-    d = torch.rand(4, 5, generator=g).requires_grad_()
-    mask = torch.rand(4, 5, generator=g) > 0.3
-    assert torch.equal(focus_weights(d, 0.0, mask), torch.ones(4, 5))  # the plain mean
-    w = focus_weights(d, 1.0, mask)
-    assert not w.requires_grad  # a weight, not a term: the gradient is still d's own
-    # focus=1: mean(w d) = mean(d^2) / mean(d) over the samples in play
-    live = d.detach()[mask]
-    torch.testing.assert_close(
-        masked_reduce(w * d.detach(), "mean", mask), live.pow(2).mean() / live.mean()
-    )
-    # the worst-fitted sample weighs most, and the weights do not depend on the distance's unit
-    assert w[mask].argmax() == live.argmax()
-    torch.testing.assert_close(focus_weights(3.0 * d, 2.0, mask), focus_weights(d, 2.0, mask))
-    # a masked-out distance moves nobody's weight
-    moved = d.detach().masked_fill(~mask, 100.0)
-    torch.testing.assert_close(focus_weights(moved, 1.0, mask)[mask], w[mask])
-    with pytest.raises(ValueError, match="focus must be >= 0, got -1"):
-        focus_weights(d, -1.0)
 
 
 def test_the_entropy_falls_back_to_a_sample_estimate_without_a_closed_form():

@@ -15,4 +15,3 @@ preference: 0.0  # scripted: != 0 makes the guide weight-aware (> 0 importance, 
 ratio_floor: 0.001  # scripted: the smallest weight ratio the weight-aware script divides by
 roles: index  # scripted, attacker-defender: who rushes (index | distance: from each agent's observation)
 imitate: both  # what the expert term imitates: both (mu* and sigma*, Eq. (12)) or mean (mu* only)
-imitation_focus: 0.0  # > 0 tilts the imitation toward the agent-steps it fits worst (1: each weighed by its own distance)
