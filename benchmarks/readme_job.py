@@ -1,15 +1,17 @@
-"""The README's main job, wall clock: evaluations inline against evaluations in the background.
+"""The README's main job, wall clock: a reference setting against the setting under test.
 
-Run: ``python benchmarks/readme_job.py [--pairs 2] [overrides ...]`` (default: the README's
-``+preset=guided``, seed 0).
+Run: ``python benchmarks/readme_job.py [--pairs 2] [--reference O ...] [--candidate O ...]
+[overrides ...]`` (default: the README's ``+preset=guided``, seed 0; the reference evaluates
+inline, ``experiment.eval_background=false``, the candidate in the background, ``=true``).
+``--reference experiment.collector=sync --candidate experiment.collector=async`` compares the
+in-process collector with the pipelined one.
 
-One process trains the same config ``2 × pairs`` times, alternating the reference
-(``experiment.eval_background=false``: every evaluation inline, as before) and the run under test
-(``experiment.eval_background=true``: evaluations in a forked child while training goes on;
-``docs/training.md``), the order swapped every pair so that neither gains from running second.
-It prints each run's wall time, where the reference's time went (update, evaluations, the
-final figures), the ratio of the medians, and whether the two kinds of run gave the same
-``metrics.json`` (they must: the evaluations are the serial ones exactly).
+One process trains the same config ``2 × pairs`` times, alternating the reference and the
+candidate, the order swapped every pair so that neither gains from running second. It prints
+each run's wall time, where its time went (update, evaluations, the final figures), the ratio
+of the medians, and whether the two kinds of run gave the same ``metrics.json`` (background
+evaluations must: they are the serial ones exactly; the async collector need not: it collects
+with the weights one update behind).
 """
 
 from __future__ import annotations
@@ -65,17 +67,10 @@ class Timers:
             setattr(owner, name, original)
 
 
-def run_once(overrides: list[str], background: bool, out: Path) -> tuple[float, dict, dict]:
+def run_once(overrides: list[str], out: Path) -> tuple[float, dict, dict]:
     """One training run: its wall time, its summary and evaluations, where its time went."""
     with initialize_config_module("cimorl.conf", version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                *overrides,
-                "experiment.progress=false",
-                f"experiment.eval_background={str(background).lower()}",
-            ],
-        )
+        cfg = compose("config", overrides=[*overrides, "experiment.progress=false"])
     update_owner = get_algorithm(cfg.algo.algorithm).cls
     parts = [*PARTS, (update_owner, "update", "updates")]
     start = time.perf_counter()
@@ -89,32 +84,41 @@ def run_once(overrides: list[str], background: bool, out: Path) -> tuple[float, 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", type=int, default=2, help="reference / background pairs")
+    parser.add_argument("--pairs", type=int, default=2, help="reference / candidate pairs")
+    parser.add_argument(
+        "--reference", nargs="+", default=["experiment.eval_background=false"], metavar="O"
+    )
+    parser.add_argument(
+        "--candidate", nargs="+", default=["experiment.eval_background=true"], metavar="O"
+    )
     parser.add_argument("--out", default=None, help="where the runs write (default: a temp dir)")
     parser.add_argument("overrides", nargs="*", default=["+preset=guided"])
     args = parser.parse_args(argv)
     register_configs()
     root = Path(args.out or tempfile.mkdtemp(prefix="readme-job-"))
     print(f"# {platform.node()} torch {torch.__version__}, overrides {args.overrides}")
-    walls: dict[bool, list[float]] = {False: [], True: []}
-    results: dict[bool, dict] = {}
+    settings = {"reference": args.reference, "candidate": args.candidate}
+    walls: dict[str, list[float]] = {k: [] for k in settings}
+    results: dict[str, dict] = {}
     for pair in range(args.pairs):
-        for background in (False, True) if pair % 2 == 0 else (True, False):
-            name = f"{'background' if background else 'inline'}_{pair}"
-            wall, result, parts = run_once(args.overrides, background, root / name)
-            walls[background].append(wall)
-            results.setdefault(background, result)
-            same = result == results[background]
+        order = ("reference", "candidate") if pair % 2 == 0 else ("candidate", "reference")
+        for kind in order:
+            name = f"{kind}_{pair}"
+            wall, result, parts = run_once([*args.overrides, *settings[kind]], root / name)
+            walls[kind].append(wall)
+            results.setdefault(kind, result)
+            same = result == results[kind]
             final = parts.pop("summary")["final"]["expected_utility_conditioned"]
             spent = ", ".join(f"{k} {v:.1f} s" for k, v in sorted(parts.items()))
             print(
-                f"{name:14s} wall {wall:7.1f} s  ({spent}); conditioned EU {final:.4f}"
+                f"{name:12s} wall {wall:7.1f} s  ({spent}); conditioned EU {final:.4f}"
                 + ("" if same else "  (differs from this kind's first run)")
             )
-    inline, background = (statistics.median(walls[b]) for b in (False, True))
+    reference, candidate = (statistics.median(walls[k]) for k in settings)
     print(
-        f"median wall: inline {inline:.1f} s, background {background:.1f} s, "
-        f"ratio {background / inline:.3f}; same metrics.json: {results[False] == results[True]}"
+        f"median wall: reference {reference:.1f} s ({' '.join(args.reference)}), candidate "
+        f"{candidate:.1f} s ({' '.join(args.candidate)}), ratio {candidate / reference:.3f}; "
+        f"same metrics.json: {results['reference'] == results['candidate']}"
     )
 
 

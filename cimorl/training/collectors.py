@@ -1,4 +1,10 @@
-"""Collectors from the ``experiment`` config: one process, several (``MultiSyncCollector``), distributed."""
+"""Collectors from the ``experiment`` config: one process, several, pipelined, distributed.
+
+``sync`` collects in the training process (or in ``MultiSyncCollector`` workers), ``async``
+collects the next batch in worker processes while the training process updates on this one
+(``MultiAsyncCollector``: every batch comes from the policy one update behind), ``distributed``
+uses torch.distributed workers.
+"""
 
 from __future__ import annotations
 
@@ -15,19 +21,22 @@ from cimorl.training.envs import EnvFactory
 
 __all__ = ["COLLECTORS", "EnvMaker", "make_collector"]
 
-COLLECTORS = ("sync", "multi", "distributed")
+COLLECTORS = ("sync", "multi", "async", "distributed")
 #: first TCP port of torch.distributed's rendezvous; the process id spreads concurrent runs
 _BASE_PORT = 29500
 _PORT_SPREAD = 1000
+#: the stream of a worker's seed that seeds its global torch RNG (its transforms take 0, 1, ...)
+_ACTION_STREAM = 1_000
 
 
 class EnvMaker:
     """Picklable constructor of one worker's env: its base env and its own transforms.
 
     The transforms are cloned here (detached from the training env, which would otherwise be
-    pickled with them); with a ``seed`` the env and every transform with a ``generator`` (e.g.
-    ``EpisodeWeights``) get seeds of their own, so that workers draw different episodes and a
-    multi-process run is reproducible.
+    pickled with them); with a ``seed`` the env, every transform with a ``generator`` (e.g.
+    ``EpisodeWeights``) and the worker process's global torch RNG (which the policy samples its
+    actions from) get seeds of their own, so that workers draw different episodes and actions and
+    a multi-process run is reproducible.
     """
 
     def __init__(
@@ -41,6 +50,8 @@ class EnvMaker:
         self.transforms = [t.clone() for t in transforms]
 
     def __call__(self) -> EnvBase:
+        if self.seed is not None:  # called in the worker process, before its first policy call
+            torch.manual_seed(derived_seed(self.seed, _ACTION_STREAM))
         base = self.make_env(self.num_envs, self.seed)
         transforms = [t.clone() for t in self.transforms]
         for i, t in enumerate(transforms):
@@ -66,7 +77,10 @@ def make_collector(
 
     Args:
         kind: ``"sync"`` (one process, or ``MultiSyncCollector`` when ``workers > 1``),
-            ``"multi"`` (``MultiSyncCollector``) or ``"distributed"``
+            ``"multi"`` (``MultiSyncCollector``), ``"async"`` (``MultiAsyncCollector``: each
+            worker collects its next batch while this process updates, with the weights of the
+            update before; the weights reach a worker only between two of its batches, so a
+            seeded run is reproducible) or ``"distributed"``
             (``torchrl.collectors.distributed.DistributedCollector``, gloo, local processes).
         env: the transformed training env (single-process collectors).
         policy: what the collector runs.
@@ -79,7 +93,7 @@ def make_collector(
     """
     if kind not in COLLECTORS:
         raise ConfigError(f"unknown experiment.collector={kind!r}: use one of {list(COLLECTORS)}")
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
     kwargs = {
         "frames_per_batch": frames_per_batch,
@@ -94,16 +108,26 @@ def make_collector(
         return Collector(env, policy, **kwargs)
     if worker_envs is None or len(worker_envs) != workers:
         raise ValueError(f"experiment.collector={kind!r} needs one worker env per worker")
-    if kind in ("sync", "multi"):
+    if kind in ("sync", "multi", "async"):
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
-        return MultiSyncCollector(
-            list(worker_envs),
-            policy,
-            # workers see new weights only after update_policy_weights_ (torchrl 0.16's default)
-            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            **kwargs,
-        )
+        # workers see new weights only after update_policy_weights_ (torchrl 0.16's default)
+        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        if kind != "async":
+            collector = MultiSyncCollector(
+                list(worker_envs), policy, weight_sync_schemes=schemes, **kwargs
+            )
+        else:
+            # the collector sends the weights when it hands a worker its next batch, while that
+            # worker waits: never inside a rollout (the Trainer leaves the call to it)
+            collector = MultiAsyncCollector(
+                list(worker_envs),
+                policy,
+                weight_sync_schemes=schemes,
+                update_at_each_batch=True,
+                **kwargs,
+            )
+        return collector
     from torchrl.collectors.distributed import DistributedCollector
 
     return DistributedCollector(

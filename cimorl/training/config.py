@@ -77,7 +77,7 @@ class ExperimentConfig:
     resume: str | None = None  # path of a checkpoint to resume from
     overwrite: bool = MISSING  # replace a run already in the output directory
     device: str = MISSING
-    collector: str = MISSING  # sync | multi | distributed
+    collector: str = MISSING  # sync | multi | async | distributed
     collector_workers: int = MISSING
     progress: bool = MISSING
     plots: bool = MISSING  # draw the run's figures (front, objectives, ...); false: metrics only

@@ -116,7 +116,10 @@ class Experiment:
                 f"experiment.collector=sync with collector_workers=1 (got {x.collector!r} with "
                 f"{x.collector_workers} workers)"
             )
-        self.workers = max(2, x.collector_workers) if self._multi_process else 1
+        if x.collector == "async":  # one worker already takes collection off the run's path
+            self.workers = x.collector_workers
+        else:
+            self.workers = max(2, x.collector_workers) if self._multi_process else 1
         if e.num_envs % self.workers:
             raise ConfigError(
                 f"env.num_envs ({e.num_envs}) must be a multiple of "
@@ -129,12 +132,13 @@ class Experiment:
             )
         self.resume_state = self._load_resume(x.resume) if x.resume else None
         threads = set_threads(x.threads, getattr(algo_cfg, "minibatch_size", None))
+        self.threads = threads  # torch's threads for the run (a worker collector moves them)
         #: whether evaluations run in a forked child while training goes on (same results)
         self.background = pick_background(
             x.eval_background,
             device=x.device,
             threads=threads,
-            in_process_collector=not self._multi_process,
+            in_process_collector=not self._multi_process or x.collector == "async",
         )
         #: the background evaluation in flight: its task, what takes its result, its iteration
         self._task: tuple[BackgroundTask, Callable[[Any], None], int] | None = None
@@ -259,7 +263,7 @@ class Experiment:
     @property
     def _multi_process(self) -> bool:
         x = self.cfg.experiment
-        return x.collector in ("multi", "distributed") or x.collector_workers > 1
+        return x.collector in ("multi", "async", "distributed") or x.collector_workers > 1
 
     def _load_resume(self, path: str) -> dict[str, Any]:
         state = load_checkpoint(path)
@@ -516,6 +520,11 @@ class Experiment:
             progress.close()
             close_logger(self.logger)  # a wandb run is finished whatever ends the run
             raise
+        finally:
+            # a worker collector takes a thread per worker from this process while it runs and
+            # gives them back on shutdown (torchrl), more than the run had asked for: the final
+            # evaluations run on the run's own threads, beside a background one
+            torch.set_num_threads(self.threads)
         if interrupt.received is not None:
             progress.close()
             path = self._save_final()

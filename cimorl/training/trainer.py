@@ -98,7 +98,10 @@ class Trainer:
                     replaced = op(batch, state)
                     batch = batch if replaced is None else replaced
                 row = self.algorithm.update(batch)
-                self.collector.update_policy_weights_()  # workers of multi-process collectors
+                if not getattr(self.collector, "update_at_each_batch", False):
+                    # workers of multi-process collectors (one that updates them itself when it
+                    # hands out a batch must not get weights in the middle of a rollout)
+                    self.collector.update_policy_weights_()
                 for op in self._ops["update"]:
                     op(row, batch, state)
                 state.elapsed_s = time.perf_counter() - start

@@ -536,6 +536,33 @@ def test_multi_process_collectors_start_two_workers(collector, tmp_path):
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize(("collector", "workers"), [("multi", 2), ("async", 1)])
+def test_worker_collectors_reproduce_a_seeded_run_and_give_back_the_threads(
+    collector, workers, tmp_path
+):
+    import torch
+
+    def rows(out):
+        cfg = make_cfg(
+            f"experiment.collector={collector}",
+            f"experiment.collector_workers={workers}",
+            "experiment.total_frames=60",
+            "experiment.checkpoint_every=0",
+        )
+        experiment = Experiment(cfg, out)
+        experiment.run()
+        assert torch.get_num_threads() == experiment.threads  # not the collector's count
+        lines = (out / "metrics.csv").read_text().splitlines()
+        header = lines[0].split(",")
+        keep = [i for i, k in enumerate(header) if k != "time_s"]
+        return [[line.split(",")[i] for i in keep] for line in lines[1:]]
+
+    first = rows(tmp_path / "a")
+    assert len(first) == 3
+    assert rows(tmp_path / "b") == first  # the workers' envs and action noise are seeded
+
+
+@pytest.mark.integration
 def test_wandb_logger_runs_offline(quiet_wandb, tmp_path):
     summary = train(make_cfg("logger=wandb"), tmp_path)
     assert math.isfinite(summary["final"]["hypervolume"])

@@ -17,6 +17,9 @@ kmeans_clusters: 20
 checkpoint_every: 5
 overwrite: false  # a directory that holds a run is refused unless resumed into
 device: cpu
+# sync (in this process; MultiSyncCollector with collector_workers > 1), multi, async (worker
+# processes collect the next batch during the update, one update behind: docs/training.md),
+# distributed
 collector: sync
 collector_workers: 1
 progress: true
