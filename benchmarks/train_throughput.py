@@ -1,7 +1,7 @@
 """Training throughput: CIMORL's update against a plain TorchRL MAPPO update on the same batch size.
 
 Run: ``python benchmarks/train_throughput.py [--iterations 2] [--threads 1] [--preset paper]
-[--profile] [--compile]``.
+[--profile] [--compile] [--collector sync|async]``.
 
 For the preset's config (``paper``: the training-parameter table, 8 envs x 250 steps = 2000
 frames, 6 epochs of minibatches of 200; ``throughput``: ``docs/benchmarks.md``), one process
@@ -15,6 +15,8 @@ measures, per iteration:
 
 and prints the ratios to the reference, the frames per second collected-and-trained, and, with
 ``--profile``, where one CIMORL minibatch spends its time (encoders, critic, weight ODE).
+``--collector async`` collects in a worker process during the update (``experiment.collector=
+async``): ``collect`` is then the wait for the next batch, which the update hides.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from torchrl.objectives import ClipPPOLoss
 from cimorl.algorithms import build_algorithm
 from cimorl.apps.config import register_configs
 from cimorl.training import make_env_factory
+from cimorl.training.collectors import EnvMaker, make_collector
 
 PRESETS = {
     # the config presets of cimorl/conf/preset/ (docs/benchmarks.md, "Training throughput")
@@ -151,12 +154,17 @@ def mappo_reference(
 
 
 def measure(
-    algo: str, overrides: list[str], iterations: int, compile_update: bool = False
+    algo: str,
+    overrides: list[str],
+    iterations: int,
+    compile_update: bool = False,
+    collector_kind: str = "sync",
 ) -> dict[str, float]:
     """Seconds per iteration of collection, prepare and the epochs, for ``algo`` on the preset.
 
     ``compile_update``: the update's losses through ``torch.compile`` (``experiment.compile``);
-    ``"first"`` is the warm-up update, which pays for compiling.
+    ``"first"`` is the warm-up update, which pays for compiling. ``collector_kind="async"``: one
+    worker process collects (``collect`` is the wait for its batch).
     """
     with initialize_config_module("cimorl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"algo={algo}", "experiment.progress=false", *overrides])
@@ -164,14 +172,29 @@ def measure(
     env = make_env_factory(cfg.env)(cfg.env.num_envs, 0)
     algorithm = build_algorithm(cfg.algo, env, cfg.model, seed=0, total_iterations=iterations + 2)
     frames = cfg.algo.frames_per_batch
-    collector = Collector(
-        TransformedEnv(env, Compose(*algorithm.transforms)),
-        algorithm.policy,
-        frames_per_batch=frames,
-        total_frames=frames * (iterations + 1),
-        auto_register_policy_transforms=False,
-        **algorithm.collector_kwargs(),
-    )
+    threads = torch.get_num_threads()
+    if collector_kind == "async":
+        maker = EnvMaker(make_env_factory(cfg.env), cfg.env.num_envs, algorithm.transforms, seed=0)
+        collector = make_collector(
+            "async",
+            None,
+            algorithm.policy,
+            frames_per_batch=frames,
+            total_frames=frames * (iterations + 1),
+            device="cpu",
+            workers=1,
+            worker_envs=[maker],
+            **algorithm.collector_kwargs(),
+        )
+    else:
+        collector = Collector(
+            TransformedEnv(env, Compose(*algorithm.transforms)),
+            algorithm.policy,
+            frames_per_batch=frames,
+            total_frames=frames * (iterations + 1),
+            auto_register_policy_transforms=False,
+            **algorithm.collector_kwargs(),
+        )
     if compile_update:
         algorithm.compile_update()
     batches = iter(collector)
@@ -193,6 +216,7 @@ def measure(
         times["prepare"] += t2 - t1
         times["epochs"] += (t3 - t2) - (t2 - t1)
     collector.shutdown()
+    torch.set_num_threads(threads)  # a worker collector's shutdown moves them
     out = {k: v / iterations for k, v in times.items()}
     out["first"] = first_s
     out["frames"] = frames
@@ -257,13 +281,19 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument(
         "--compile", action="store_true", help="torch.compile the update (experiment.compile)"
     )
+    parser.add_argument(
+        "--collector",
+        choices=["sync", "async"],
+        default="sync",
+        help="async: a worker process collects during the update (experiment.collector=async)",
+    )
     parser.add_argument("overrides", nargs="*", help="more Hydra overrides")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     register_configs()
     overrides = [*PRESETS[args.preset], *args.overrides]
     results = {
-        algo: measure(algo, overrides, args.iterations, args.compile)
+        algo: measure(algo, overrides, args.iterations, args.compile, args.collector)
         for algo in ("cimorl", "momappo")
     }
     ref = results["cimorl"]
@@ -272,7 +302,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     print(
         f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
         f"{args.threads} thread(s), preset {args.preset}: {int(ref['frames'])} frames/iteration, "
-        f"{int(ref['epochs_n'])} epochs of minibatches of {int(ref['minibatch'])}"
+        f"{int(ref['epochs_n'])} epochs of minibatches of {int(ref['minibatch'])}, "
+        f"{args.collector} collector"
     )
     head = (
         f"{'':28}{'collect s':>10}{'prepare s':>10}{'epochs s':>10}{'x MAPPO':>9}{'frames/s':>10}"

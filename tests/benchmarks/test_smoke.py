@@ -116,6 +116,21 @@ def test_benchmark_runs(name, capsys, tmp_path, tiny_checkpoints):
 
 
 @pytest.mark.integration
+def test_train_throughput_runs_with_the_async_collector(capsys):
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        results = _load("train_throughput").main(
+            ["--preset", "smoke", "--iterations", "1", "--threads", "1", "--collector", "async"]
+        )
+    finally:
+        torch.set_num_threads(threads)
+    assert "async collector" in capsys.readouterr().out
+    assert results["cimorl"]["frames"] == 20 and results["cimorl"]["epochs"] > 0
+
+
+@pytest.mark.integration
 def test_quality_run_reads_every_criterion_from_the_run(tmp_path, capsys):
     """The checks follow the run's final evaluation: a doctored one that meets every criterion
     holds all (and the curves' evaluations, ``evaluations``, are not what they read)."""
