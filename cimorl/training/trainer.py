@@ -63,7 +63,8 @@ class Trainer:
     Args:
         algorithm: what learns.
         collector: any TorchRL collector (iterable of batches, ``update_policy_weights_``,
-            ``shutdown``).
+            ``shutdown``). The loop sends the weights after every update, unless the collector
+            sends them itself as it hands out a batch (``update_at_each_batch``).
         state: where the counters and the history live (a resumed run passes its own).
 
     Examples:
