@@ -59,6 +59,7 @@ EXTERNAL = frozenset(
         "LossModule",
         "MultiAgentMLP",
         "MultiSyncCollector",
+        "MultiAsyncCollector",
         "NormalizeReward",
         "PettingZooWrapper",
         "QMixer",
