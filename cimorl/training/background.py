@@ -44,11 +44,15 @@ def fork_available() -> bool:
     return hasattr(os, "fork") and sys.platform != "darwin"
 
 
-def pick_background(setting: Any, *, device: str, threads: int, in_process_collector: bool) -> bool:
+def pick_background(
+    setting: Any, *, device: str, threads: int, collector_spares_cores: bool
+) -> bool:
     """Whether a run evaluates in the background, for ``experiment.eval_background``.
 
-    ``auto``: where :func:`fork_available`, the device is the CPU, the collector runs in this
-    process and ``threads`` (torch's, for the run) is below the machine's cores. ``true`` asks for
+    ``auto``: where :func:`fork_available`, the device is the CPU, the collector leaves the
+    machine's other cores free (it runs in this process, or in one pipelined worker that idles
+    through most of an update) and ``threads`` (torch's, for the run) is below the machine's
+    cores. ``true`` asks for
     it and is refused (``ConfigError``) where it cannot work; ``false`` evaluates inline.
     """
     text = str(setting).strip().lower()
@@ -72,7 +76,7 @@ def pick_background(setting: Any, *, device: str, threads: int, in_process_colle
             )
         return True
     cores = os.cpu_count() or 1
-    return fork_available() and on_cpu and in_process_collector and threads < cores
+    return fork_available() and on_cpu and collector_spares_cores and threads < cores
 
 
 class BackgroundTask:

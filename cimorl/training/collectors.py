@@ -108,26 +108,24 @@ def make_collector(
         return Collector(env, policy, **kwargs)
     if worker_envs is None or len(worker_envs) != workers:
         raise ValueError(f"experiment.collector={kind!r} needs one worker env per worker")
-    if kind in ("sync", "multi", "async"):
+    if kind != "distributed":
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
         # workers see new weights only after update_policy_weights_ (torchrl 0.16's default)
         schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
         if kind != "async":
-            collector = MultiSyncCollector(
+            return MultiSyncCollector(
                 list(worker_envs), policy, weight_sync_schemes=schemes, **kwargs
             )
-        else:
-            # the collector sends the weights when it hands a worker its next batch, while that
-            # worker waits: never inside a rollout (the Trainer leaves the call to it)
-            collector = MultiAsyncCollector(
-                list(worker_envs),
-                policy,
-                weight_sync_schemes=schemes,
-                update_at_each_batch=True,
-                **kwargs,
-            )
-        return collector
+        # the collector sends the weights when it hands a worker its next batch, while that
+        # worker waits: never inside a rollout (the Trainer leaves the call to it)
+        return MultiAsyncCollector(
+            list(worker_envs),
+            policy,
+            weight_sync_schemes=schemes,
+            update_at_each_batch=True,
+            **kwargs,
+        )
     from torchrl.collectors.distributed import DistributedCollector
 
     return DistributedCollector(

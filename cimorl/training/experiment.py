@@ -138,7 +138,8 @@ class Experiment:
             x.eval_background,
             device=x.device,
             threads=threads,
-            in_process_collector=not self._multi_process or x.collector == "async",
+            collector_spares_cores=not self._multi_process
+            or (x.collector == "async" and self.workers == 1),
         )
         #: the background evaluation in flight: its task, what takes its result, its iteration
         self._task: tuple[BackgroundTask, Callable[[Any], None], int] | None = None

@@ -96,16 +96,18 @@ def test_running_turns_false_once_done_and_cancel_stops_a_long_child():
     ],
 )
 def test_pick_background(setting, device, threads, in_process, expected):
-    got = pick_background(setting, device=device, threads=threads, in_process_collector=in_process)
+    got = pick_background(
+        setting, device=device, threads=threads, collector_spares_cores=in_process
+    )
     assert got is expected
 
 
 def test_pick_background_refuses_what_cannot_work(monkeypatch):
     with pytest.raises(ConfigError, match=r"experiment\.eval_background.*'sometimes'"):
-        pick_background("sometimes", device="cpu", threads=1, in_process_collector=True)
+        pick_background("sometimes", device="cpu", threads=1, collector_spares_cores=True)
     with pytest.raises(ConfigError, match="device 'cuda:0'"):
-        pick_background("true", device="cuda:0", threads=1, in_process_collector=True)
+        pick_background("true", device="cuda:0", threads=1, collector_spares_cores=True)
     monkeypatch.setattr(sys, "platform", "darwin")
-    assert not pick_background("auto", device="cpu", threads=1, in_process_collector=True)
+    assert not pick_background("auto", device="cpu", threads=1, collector_spares_cores=True)
     with pytest.raises(ConfigError, match=r"os\.fork"):
-        pick_background("true", device="cpu", threads=1, in_process_collector=True)
+        pick_background("true", device="cpu", threads=1, collector_spares_cores=True)
