@@ -2,7 +2,8 @@
 
 Run ``cimorl-eval checkpoint=outputs/.../checkpoint.pt``, or ``cimorl-eval policy=scripted
 env=resource`` for the scenario's scripted controller (no checkpoint; ``env.options...`` as
-``cimorl-train`` takes them). Options: ``out=DIR`` (default ``outputs/eval/<date>/<time>``),
+``cimorl-train`` takes them; ``script={preference: 0.5}`` sets the controller's own
+arguments). Options: ``out=DIR`` (default ``outputs/eval/<date>/<time>``),
 ``eval_weights=N`` (the first N weights of w*), ``episodes=E`` (starts per weight), ``seed=S``
 (env seed of the evaluation), ``device=cpu`` and ``ref_point=[...]`` (hypervolume reference
 point, in the normalised units: 0 is the random policy). The output dir gets ``metrics.json``,
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -43,7 +45,7 @@ def _app(cfg: DictConfig) -> None:
             print(
                 "\n".join(
                     [
-                        f"cimorl-eval scripted controller ({r['controller']}) on {r['env']} "
+                        f"cimorl-eval scripted controller ({_controller(r)}) on {r['env']} "
                         f"({len(r['returns'])} weights x {r['eval_episodes']} starts, seed "
                         f"{r['eval_seed']})",
                         f"  rollouts: {headline(r['rollouts'])}",
@@ -123,6 +125,11 @@ def _check_checkpoint_options(cfg: DictConfig) -> None:
             f"{(given or ['weights_seed'])[0]!r} is for policy=scripted: a checkpoint brings its "
             "own env and weights"
         )
+    if cfg.script:
+        raise ConfigError(
+            f"script={OmegaConf.to_container(cfg.script)} is for policy=scripted (the scripted "
+            "controller's arguments): a checkpoint's policy has none"
+        )
 
 
 def _training_defaults() -> dict[str, Any]:
@@ -150,6 +157,11 @@ def _scripted(cfg: DictConfig, out: Path) -> dict[str, Any]:
             f"{refused[0]}= does not apply to policy=scripted (the scenario's scripted controller "
             "is deterministic and needs no checkpoint)"
         )
+    if cfg.script is not None and not isinstance(cfg.script, Mapping):
+        raise ConfigError(
+            "script must be a mapping of the scripted controller's arguments (e.g. "
+            f"script={{preference: 0.5}}) or null, got {cfg.script!r}"
+        )
     d = _training_defaults()
     given = {k: cfg[k] for k in ("eval_weights", "episodes", "seed", "weights_seed", "device")}
     d.update({k: v for k, v in given.items() if v is not None})
@@ -167,7 +179,13 @@ def _scripted(cfg: DictConfig, out: Path) -> dict[str, Any]:
         ref_point=ref,
         device=str(d["device"]),
         plots=cfg.plots,
+        script=None if cfg.script is None else OmegaConf.to_container(cfg.script, resolve=True),
     )
+
+
+def _controller(r: dict[str, Any]) -> str:
+    """The controller's class and the options it was given: ``ResourceHeuristic, preference=0.5``."""
+    return ", ".join([r["controller"], *(f"{k}={v}" for k, v in r["script"].items())])
 
 
 def headline(m: dict) -> str:

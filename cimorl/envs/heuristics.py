@@ -152,6 +152,11 @@ class ResourceHeuristic(TensorDictModuleBase):
         ]
         self.out_keys = [(group, "action")]
 
+    @property
+    def weight_aware(self) -> bool:
+        """Whether the objective weights bend the actions (``preference != 0``): a front, not a point."""
+        return self.preference != 0.0
+
     def _distance(self, tensordict: TensorDictBase, rel: torch.Tensor) -> torch.Tensor:
         """``[*B, N, K]`` distance to each consumer, divided by its weight ratio ``r_k^p``."""
         dist = rel.norm(dim=-1)
@@ -272,6 +277,9 @@ class AttackDefendHeuristic(TensorDictModuleBase):
         self.roles = roles
         self.in_keys = [] if groups is None else [(g, "observation") for g in groups]
         self.out_keys = [] if groups is None else [(g, "action") for g in groups]
+
+    #: the script never reads the objective weights: its front is one point
+    weight_aware = False
 
     def _rushers(self, obs: TensorDictBase, home: torch.Tensor) -> torch.Tensor:
         """Which agents rush, ``[n, 1]`` (``roles="index"``) or ``[*B, n, 1]`` (``"distance"``)."""

@@ -10,6 +10,7 @@ normalise with bounds measured on the evaluation's own starts.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.envs import Compose, TransformedEnv
 
 from cimorl._utils import scenario_of
+from cimorl.envs.opponents import configured_controller
 from cimorl.errors import ConfigError
 from cimorl.metrics import front_from_returns
 from cimorl.objectives import uniform_simplex
@@ -62,6 +64,11 @@ OVERRIDABLE = (
 SCRIPTED_NOTE = (
     "the scripted controller ignores the objective weights: every weight gets the same returns, "
     "so its front is one point (the front's and the conditioned expected utility coincide)"
+)
+#: the same for a controller that reads the weights (``script.preference != 0``)
+WEIGHT_AWARE_NOTE = (
+    "the scripted controller reads the objective weights: each weight gets its own returns, "
+    "so its front is a front of its own (the front's and the conditioned expected utility may differ)"
 )
 
 
@@ -432,6 +439,7 @@ def evaluate_scripted(
     ref_point: list[float] | None = None,
     device: str = "cpu",
     plots: bool = True,
+    script: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate the scripted controller of ``env``'s scenario; write ``metrics.json`` and plots.
 
@@ -439,8 +447,10 @@ def evaluate_scripted(
     starts per weight for each of the first ``eval_weights`` points of ``w*``
     (:func:`evaluation_weights` from ``weights_seed``), returns normalised with
     :func:`~cimorl.training.bounds.compute_bounds` on the same starts (0: random, 1: upper
-    bound). The controller ignores the weights, so its front is one point
-    (:data:`SCRIPTED_NOTE`, written as ``note``); there is no critic front and no weight plot.
+    bound). The reference controller ignores the weights, so its front is one point
+    (:data:`SCRIPTED_NOTE`, written as ``note``); ``script`` options that make it read them
+    (``ResourceHeuristic``'s ``preference``) give a front (:data:`WEIGHT_AWARE_NOTE`). There is
+    no critic front and no weight plot.
 
     Args:
         env: an env config as ``cimorl-train`` takes it (``_target_``, ``max_steps``,
@@ -453,10 +463,15 @@ def evaluate_scripted(
         gamma, rho: the discount of the discounted returns, the utility's augmentation.
         ref_point: ``[K]`` hypervolume reference in normalised units (default 0: random).
         device: where the env runs.
+        script: the controller's constructor arguments to override (``{"preference": 0.5,
+            "ratio_floor": 1.0}`` for the resource scenario's weight-aware script); the others
+            keep the scenario's values. The bounds' ``scripted`` level stays the reference
+            controller's.
 
     Raises:
-        ConfigError: a scenario without a scripted controller, a bad count or reference point,
-            a device this machine lacks.
+        ConfigError: a scenario without a scripted controller, a ``script`` option the
+            controller does not take or refuses, a bad count or reference point, a device this
+            machine lacks.
     """
     from cimorl.plots import plot_front, plot_normalised_returns
 
@@ -475,6 +490,12 @@ def evaluate_scripted(
             "(Scenario.scripted_policy): policy=scripted needs a cimorl scenario that ships one, "
             "e.g. env=resource or env=attack_defend"
         )
+    script = dict(script or {})
+    try:
+        policy = configured_controller(policy, script)
+    except ValueError as err:
+        raise ConfigError(f"script: {err}") from None
+    weight_aware = bool(getattr(policy, "weight_aware", False))
     k = next(iter(probe.full_reward_spec.values(True, True))).shape[-1]
     ref_point = validate_ref_point(ref_point, k, where="ref_point")
     weights = evaluation_weights(k, eval_weights, seed=weights_seed, size=num_eval_weights)
@@ -504,7 +525,8 @@ def evaluate_scripted(
         ev["normalised_returns"], w, rho
     )
     out.mkdir(parents=True, exist_ok=True)
-    title = f"scripted on {name}"
+    label = ", ".join(f"{k}={v}" for k, v in script.items())
+    title = f"scripted ({label}) on {name}" if label else f"scripted on {name}"
     episode, files = _episode_plots(
         policy,
         [],
@@ -516,13 +538,14 @@ def evaluate_scripted(
         out=out,
         plots=plots,
     )
-    returns = np.asarray(ev["returns"])  # [W, K], every row the same
+    returns = np.asarray(ev["returns"])  # [W, K], every row the same unless weight-aware
     names = objective_names(probe, k)
     files.update(front=None, critic_front=None, normalised_returns=None)  # no critic front
     if plots:
         point = bounds.normalise(front_from_returns(returns))
+        what = "its front over w" if weight_aware else "one point: it ignores w"
         files["front"] = plot_front(
-            {"scripted controller (one point: it ignores w)": point},
+            {f"scripted controller ({what})": point},
             out / FILES["front"],
             objective_names=names,
             title=f"{title}: normalised returns",
@@ -538,8 +561,9 @@ def evaluate_scripted(
         "policy": "scripted",
         "algo": "scripted",
         "controller": type(policy).__name__,
+        "script": script,
         "env": name,
-        "note": SCRIPTED_NOTE,
+        "note": WEIGHT_AWARE_NOTE if weight_aware else SCRIPTED_NOTE,
         "eval_seed": seed,
         "eval_episodes": episodes,
         "eval_actions": "mean",  # a scripted controller is deterministic

@@ -107,6 +107,7 @@ class EvalConfig:
     policy: str = MISSING  # checkpoint | scripted (the scenario's scripted controller, env=...)
     checkpoint: str | None = MISSING  # a checkpoint.pt written by cimorl-train (policy=checkpoint)
     env: EnvConfig = MISSING  # policy=scripted: the env, as cimorl-train takes it
+    script: Any = MISSING  # policy=scripted: controller arguments (a mapping; Any: Hydra sets a dict over null)
     out: str = MISSING  # output dir (also Hydra's run dir)
     eval_weights: int | None = MISSING  # the first N of w*; null: the run's experiment.eval_weights
     episodes: int | None = MISSING  # starts per weight; null: the run's final_eval_episodes

@@ -258,6 +258,31 @@ def test_the_scripted_controller_is_evaluated_without_a_checkpoint(tmp_path):
     assert other["bounds"]["low"] != r["bounds"]["low"]  # other starts, other random level
 
 
+def test_a_weight_aware_script_is_evaluated_as_a_front(tmp_path):
+    from cimorl.training import evaluate_scripted
+
+    env = {**SMALL_RESOURCE, "max_steps": 30}  # long enough for the choice of consumer to show
+    kw = dict(eval_weights=4, episodes=2, seed=5, plots=False)
+    ref = evaluate_scripted(env, tmp_path / "ref", **kw)
+    same = evaluate_scripted(env, tmp_path / "p0", script={"preference": 0.0}, **kw)
+    aware = evaluate_scripted(env, tmp_path / "p4", script={"preference": 4.0}, **kw)
+    np.testing.assert_allclose(same["normalised_returns"], ref["normalised_returns"])
+    assert ref["script"] == {} and aware["script"] == {"preference": 4.0}
+    assert "reads the objective weights" in aware["note"] and "ignores" in ref["note"]
+    norm, base = np.asarray(aware["normalised_returns"]), np.asarray(ref["normalised_returns"])
+    assert not np.allclose(norm, np.tile(norm[0], (len(norm), 1)))  # a front, not a point
+    # the weight that favours consumer 0 most over consumer 1 gets at least the reference's
+    # delivery there; the bounds' scripted level stays the reference controller's
+    w = np.asarray(aware["weights"])
+    favour = int(np.argmax(w[:, 0] / w[:, 1]))
+    assert norm[favour, 0] >= base[favour, 0] - 1e-9
+    assert aware["bounds"]["scripted_normalised"] == ref["bounds"]["scripted_normalised"]
+    with pytest.raises(ConfigError, match=r"\['bogus'\] are not arguments of ResourceHeuristic"):
+        evaluate_scripted(env, tmp_path / "x", script={"bogus": 1}, **kw)
+    with pytest.raises(ConfigError, match="preference must be a finite number"):
+        evaluate_scripted(env, tmp_path / "x", script={"preference": float("nan")}, **kw)
+
+
 def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, capsys, caplog):
     quiet = ["hydra/job_logging=none", "hydra/hydra_logging=none"]
     argv = [
@@ -265,11 +290,12 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
         *("env=attack_defend", "env.options.n_teams=2", "env.options.n_agents=2"),
         *("env.max_steps=8", "eval_weights=2", "episodes=2", f"out={tmp_path / 'ad'}"),
         "plots=false",  # the console option reaches evaluate_scripted
+        "script={rush: 0.25}",  # and so do the controller's own arguments
     ]
     monkeypatch.setattr(sys, "argv", ["cimorl-eval", *argv, *quiet])
     main()
     text = capsys.readouterr().out
-    assert "scripted controller (AttackDefendHeuristic) on attack_defend" in text
+    assert "scripted controller (AttackDefendHeuristic, rush=0.25) on attack_defend" in text
     assert "2 weights x 2 starts" in text and "front is one point" in text
     result = json.loads((tmp_path / "ad" / FILES["metrics"]).read_text())
     assert np.asarray(result["returns"]).shape == (2, 2) and result["episode"]["steps"] == 8
@@ -278,6 +304,8 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
     # a scenario without a scripted controller, a checkpoint run given an env: one clear error
     for args, message in (
         (["policy=scripted", "env=pettingzoo", "env.max_steps=4"], "has no scripted controller"),
+        (["policy=scripted", "script=3"], "script must be a mapping"),
+        (["checkpoint=x.pt", "script={preference: 1}"], "is for policy=scripted"),
         (["env=attack_defend", "checkpoint=x.pt"], "is for policy=scripted"),
         ([], "checkpoint is required"),
     ):
