@@ -17,6 +17,11 @@ encoder with every set evaluated element by element (``DeepSet.dedupe`` off: the
 before scalar sets went through their distinct values), and ``deep/entry`` what that saves.
 One CIMORL update runs two encoders (actor and critic), so these ratios bound what the choice
 changes in ``benchmarks/train_throughput.py`` (``model.encoder=lean`` as an override).
+
+The last lines bound what evaluating actor and critic encoders in one batched call (stacked
+parameters) could gain: one DeepSets forward + backward on ``2 B`` frames against two on ``B``
+(the same FLOPs; one call has half the per-op overhead, and a stacked call could do no
+better than that).
 """
 
 from __future__ import annotations
@@ -130,6 +135,21 @@ def measure(scenario: str, samples: list[int], repeats: int) -> dict[str, dict[s
     return rows
 
 
+def stacking_bound(scenario: str, samples: list[int], repeats: int) -> dict[int, float]:
+    """Per batch size B: one DeepSets fwd + bwd on 2 B frames over two on B (alternated)."""
+    bound = {}
+    for num_envs in samples:
+        runs = {}
+        for size in (num_envs, 2 * num_envs):
+            env, group, td = _observations(scenario, size)
+            torch.manual_seed(0)
+            module = encoder_class(env, "deepsets").for_env(env, group).as_module(group)
+            runs[size] = _forward_backward(module, td.select(*module.in_keys), group)
+        best = _best(runs, repeats)
+        bound[num_envs] = best[2 * num_envs] / (2 * best[num_envs])
+    return bound
+
+
 def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, nargs="+", default=[200, 2000])
@@ -156,6 +176,12 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]
             label = f"{name} {unit}".strip()
             values = "".join(f"{v * scale:12.1f}" for v in (deep, lean, entry))
             print(f"{label:28s}{values}{lean / deep:12.3f}{deep / entry:12.3f}")
+        for size, ratio in stacking_bound(scenario, args.samples, args.repeats).items():
+            rows["deepsets"][f"stack_bound_{size}"] = ratio
+            print(
+                f"one deepsets call on {2 * size} frames / two on {size}: {ratio:.3f} (a "
+                f"stacked actor + critic call saves at most {1 - ratio:.0%} of the two)"
+            )
     return results
 
 
