@@ -178,9 +178,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]
             print(f"{label:28s}{values}{lean / deep:12.3f}{deep / entry:12.3f}")
         for size, ratio in stacking_bound(scenario, args.samples, args.repeats).items():
             rows["deepsets"][f"stack_bound_{size}"] = ratio
+            gain = f"saves at most {1 - ratio:.0%}" if ratio < 1 else "saves nothing"
             print(
                 f"one deepsets call on {2 * size} frames / two on {size}: {ratio:.3f} (a "
-                f"stacked actor + critic call saves at most {1 - ratio:.0%} of the two)"
+                f"stacked actor + critic call {gain} of the two)"
             )
     return results
 

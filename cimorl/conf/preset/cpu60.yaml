@@ -5,7 +5,10 @@
 # with the 400 DAgger steps per batch it was measured with (the README's budget uses 100), and
 # the guide's share kept at 0.5 for the second half of the run (alpha_max: on seeds 0-4 every
 # seed's EU over the front above the script's, conditioned EU 0.0273 +- 0.0003 against
-# 0.0239 +- 0.0062 without; docs/benchmarks.md, "Keeping the guide's share").
+# 0.0239 +- 0.0062 without; docs/benchmarks.md, "Keeping the guide's share"). For the largest
+# front add algo.expert.preference=0.25 algo.expert.ratio_floor=0.25: HV 2.80e-3 on seeds 0-4
+# (2.1x the script's), but a broken link at one evaluation weight on two seeds ("A floor under
+# the guide's weight ratio").
 defaults:
   - override /algo: cimorl_guided
   - override /model: relative
