@@ -151,6 +151,7 @@ def stacking_bound(scenario: str, samples: list[int], repeats: int) -> dict[int,
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """Print and return, per scenario, each encoder's row and ``stack_bound`` (per batch size)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, nargs="+", default=[200, 2000])
     parser.add_argument(
@@ -176,8 +177,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, float]]
             label = f"{name} {unit}".strip()
             values = "".join(f"{v * scale:12.1f}" for v in (deep, lean, entry))
             print(f"{label:28s}{values}{lean / deep:12.3f}{deep / entry:12.3f}")
+        rows["stack_bound"] = {}
         for size, ratio in stacking_bound(scenario, args.samples, args.repeats).items():
-            rows["deepsets"][f"stack_bound_{size}"] = ratio
+            rows["stack_bound"][f"fwd_bwd_{size}"] = ratio
             gain = f"saves at most {1 - ratio:.0%}" if ratio < 1 else "saves nothing"
             print(
                 f"one deepsets call on {2 * size} frames / two on {size}: {ratio:.3f} (a "

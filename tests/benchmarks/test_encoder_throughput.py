@@ -23,6 +23,9 @@ def test_encoder_throughput_reports_both_encoders_per_scenario(capsys):
         torch.set_num_threads(threads)
     assert set(results) == {"resource", "attack_defend"}
     for rows in results.values():
+        # one call on 2B frames over two on B, per B: what a stacked actor + critic call bounds
+        bound = rows.pop("stack_bound")
+        assert set(bound) == {"fwd_bwd_5", "fwd_bwd_6"} and all(v > 0 for v in bound.values())
         assert set(rows) == {"deepsets", "lean", "entrywise"}
         for row in rows.values():
             assert set(row) == {"fwd_bwd_5", "fwd_bwd_6", "flops_fwd_bwd", "params", "act_1"}
@@ -35,4 +38,5 @@ def test_encoder_throughput_reports_both_encoders_per_scenario(capsys):
     resource, attack = results["resource"], results["attack_defend"]
     assert resource["deepsets"]["flops_fwd_bwd"] < 0.8 * resource["entrywise"]["flops_fwd_bwd"]
     assert attack["deepsets"]["flops_fwd_bwd"] == attack["entrywise"]["flops_fwd_bwd"]
-    assert "deep/entry" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "deep/entry" in out and "one deepsets call on 12 frames / two on 6" in out
