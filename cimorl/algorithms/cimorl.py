@@ -33,6 +33,7 @@ class CIMORLConfig(PPOConfig):
     regret_coeff: float = MISSING  # weight of the regret inside loss_weights
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
     policy_signal: str = MISSING  # weighted_sum | j_max (the paper) | utility, see CIMORLLoss
+    signal_mix: float = MISSING  # weighted_sum's weights mixed toward uniform: (1 - l) w + l / K
     # the human-preference prior (Sec. IV-B, Remark): [K] for every agent, [N][K] per agent, or
     # {group: [K] | [N][K]} per team; null: none
     preference: Any = MISSING
@@ -44,6 +45,7 @@ class CIMORLConfig(PPOConfig):
     #: values of fields added after checkpoints were written: what those runs used (to_config)
     LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {
         "policy_signal": "j_max",
+        "signal_mix": 0.0,
         "preference": None,
         "preference_coeff": 0.0,
         "spectral_coeff": 0.0,
@@ -56,6 +58,12 @@ class CIMORLConfig(PPOConfig):
         check_range("algo.regret_coeff", self.regret_coeff, 0.0)
         check_choice("algo.regret_kind", self.regret_kind, ("selection", "paper"))
         check_choice("algo.policy_signal", self.policy_signal, POLICY_SIGNALS)
+        check_range("algo.signal_mix", self.signal_mix, 0.0, 1.0)
+        if self.signal_mix and self.policy_signal != "weighted_sum":
+            raise ValueError(
+                f"algo.signal_mix={self.signal_mix} mixes the weights of "
+                f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
+            )
         check_range("algo.preference_coeff", self.preference_coeff, 0.0)
         check_range("algo.spectral_coeff", self.spectral_coeff, 0.0)
 
@@ -87,6 +95,7 @@ class CIMORL(PPOAlgorithm):
             regret_coeff=c.regret_coeff,
             regret_kind=c.regret_kind,
             policy_signal=c.policy_signal,
+            signal_mix=c.signal_mix,
             rho=c.rho,
             preference=self._preference(modules.group),
             preference_coeff=c.preference_coeff,

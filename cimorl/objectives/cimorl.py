@@ -110,6 +110,11 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             ``J_k`` proportional to ``1 / w_k`` (docs/objectives.md, "Which way a weight
             points"). ``loss_weights`` uses the same team advantage.
         rho: the augmentation ``rho >= 0`` of the ``"utility"`` signal (the evaluation's).
+        signal_mix: ``lambda`` in [0, 1]: the ``"weighted_sum"`` signal weighs the advantages with
+            ``(1 - lambda) w + lambda / K`` instead of ``w``, so that an objective of near-zero
+            weight keeps ``lambda / K`` of the signal (the policy still acts from ``w``; the
+            weight term and ``j_max`` are unchanged). 0, the default, is ``weighted_sum`` as
+            above; 1 is the unweighted sum.
         **kwargs: the options of :class:`MultiObjectivePPOLoss` (``clip_epsilon``,
             ``entropy_coeff``, ``critic_coeff``, ``expert_coeff``, ``alpha``, ``use_expert``,
             ``normalize_advantage``, ``loss_critic_type``, ``reduction``).
@@ -190,6 +195,7 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         preference: Tensor | None = None,
         preference_coeff: float = 0.0,
         rho: float = 0.01,
+        signal_mix: float = 0.0,
         **kwargs: Any,
     ) -> None:
         if policy_signal not in POLICY_SIGNALS:
@@ -198,6 +204,13 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             )
         if not rho >= 0:  # also NaN
             raise ValueError(f"rho must be >= 0, got {rho}")
+        if not 0.0 <= signal_mix <= 1.0:  # also NaN
+            raise ValueError(f"signal_mix must lie in [0, 1], got {signal_mix}")
+        if signal_mix and policy_signal != "weighted_sum":
+            raise ValueError(
+                f"signal_mix={signal_mix} mixes the weights of policy_signal='weighted_sum' only, "
+                f"got policy_signal={policy_signal!r}"
+            )
         if not hasattr(weight_sampler, "get_dist"):
             raise ValueError(
                 "weight_sampler must build the Dirichlet with get_dist(tensordict) (a "
@@ -230,6 +243,7 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         self.archive_source = archive_source
         self.policy_signal = policy_signal
         self.rho = float(rho)
+        self.signal_mix = float(signal_mix)
         device = self.alpha.device
         self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
         self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
@@ -360,7 +374,13 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         k = advantage.shape[-1]
         diagnostics = {"j_max_hist": _share(j_max, k, value.dtype)}
         if self.policy_signal == "weighted_sum":  # the ablation: every objective, every sample
-            team = (weights * advantage).sum((-1, -2))  # sum_j sum_i w_ji A_ji / s_i
+            w = weights
+            if self.signal_mix:  # (1 - lambda) w + lambda / K, masked agents kept at zero
+                uniform = torch.full_like(weights, 1.0 / k)
+                if mask is not None:
+                    uniform = uniform * mask.unsqueeze(-1)
+                w = (1.0 - self.signal_mix) * weights + self.signal_mix * uniform
+            team = (w * advantage).sum((-1, -2))  # sum_j sum_i w_ji A_ji / s_i
         elif self.policy_signal == "utility":  # d/dJ of min_i sum_j w_ji g_ji + rho sum g
             gain = (value - nadir) / scale  # [*B, N, K]: V over the nadir, in range units
             binding = (weights * gain).sum(-2).argmin(-1)  # [*B]

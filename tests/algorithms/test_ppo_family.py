@@ -63,6 +63,17 @@ def test_to_config_names_a_missing_or_unknown_field():
         to_config(CIMORLConfig, {**algo, "learning_rate": 0.1})
 
 
+def test_signal_mix_reaches_the_loss_and_needs_the_weighted_sum():
+    _, _, algo = build("algo.signal_mix=0.25")
+    (loss,) = algo.losses.values()
+    assert loss.signal_mix == 0.25 and loss.policy_signal == "weighted_sum"
+    data = dict(make_cfg().algo)
+    with pytest.raises(ConfigError, match=r"algo\.signal_mix=0\.5 mixes the weights of"):
+        to_config(CIMORLConfig, {**data, "signal_mix": 0.5, "policy_signal": "j_max"})
+    with pytest.raises(ConfigError, match=r"algo\.signal_mix"):
+        to_config(CIMORLConfig, {**data, "signal_mix": 2.0})
+
+
 @pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "momappo"])
 def test_update_learns_from_a_batch_and_advances_the_schedules(algo):
     _, env, a = build(f"algo={algo}")

@@ -407,6 +407,32 @@ def test_weighted_sum_signal_uses_every_objective_in_deviation_units(setup):
         CIMORLLoss.from_modules(m, policy_signal="mean")
 
 
+def test_signal_mix_weighs_the_sum_toward_uniform_weights(setup):
+    """signal_mix=l: sum_j sum_i ((1 - l) w_ji + l / K) A_ji / s_i; l = 1 ignores the weights."""
+    m, td, paper = setup
+    a, archive = td["agents", "advantage"], paper.archive
+    scale = archive.utopia - archive.nadir + archive.eps
+
+    def signal(mix: float) -> torch.Tensor:
+        loss = CIMORLLoss.from_modules(
+            m, archive=archive, policy_signal="weighted_sum", signal_mix=mix
+        )
+        return loss.team_advantage(td)
+
+    w = td["agents", "weights"]
+    unweighted = (a / scale).sum((-1, -2)) / K
+    torch.testing.assert_close(signal(1.0), unweighted)
+    torch.testing.assert_close(signal(0.3), 0.7 * (w * a / scale).sum((-1, -2)) + 0.3 * unweighted)
+    # what the policy sees does not change: only its signal (the weights stay in the batch)
+    torch.testing.assert_close(td["agents", "weights"], w)
+    for mix, signal_name, message in (
+        (1.5, "weighted_sum", r"signal_mix must lie in \[0, 1\], got 1\.5"),
+        (0.2, "j_max", r"signal_mix=0\.2 mixes the weights of policy_signal='weighted_sum' only"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            CIMORLLoss.from_modules(m, policy_signal=signal_name, signal_mix=mix)
+
+
 def test_utility_signal_is_the_gradient_direction_of_the_evaluated_utility(setup):
     """policy_signal="utility": sum_j w_jb A_jb / s_b + rho sum_ji A_ji / s_i, b the binding objective."""
     m, td, paper = setup

@@ -17,6 +17,9 @@ regret_kind: selection
 # utility: the direction of the evaluated utility itself, Eq. (3) from the nadir, which reads a
 # weight the other way (a small w_k makes k the binding objective; docs/objectives.md).
 policy_signal: weighted_sum
+# weighted_sum's weights mixed toward uniform, (1 - l) w + l / K: every objective keeps l / K of
+# the signal at every weight (the policy still acts from w); 0: off
+signal_mix: 0.0
 # the human-preference prior (Sec. IV-B, Remark): pulls the Dirichlet mean toward a preference,
 # [K] for every agent, [N][K] per agent or {team_0: [K], ...} per team; off while the coeff is 0
 preference: null
