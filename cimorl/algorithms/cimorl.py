@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -10,9 +10,10 @@ import torch
 from omegaconf import MISSING
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.envs import InitTracker
+from torchrl.envs import EnvBase, InitTracker
 from torchrl.objectives import LossModule
 
+from cimorl._utils import scenario_of
 from cimorl.algorithms.config import check_choice, check_range
 from cimorl.algorithms.ppo import PPOAlgorithm, PPOConfig
 from cimorl.algorithms.registry import register
@@ -34,6 +35,9 @@ class CIMORLConfig(PPOConfig):
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
     policy_signal: str = MISSING  # weighted_sum | j_max (the paper) | utility, see CIMORLLoss
     signal_mix: float = MISSING  # weighted_sum's weights mixed toward uniform: (1 - l) w + l / K
+    # the objectives signal_mix mixes: scenario objective names or indices (negative from the
+    # end), e.g. [collision, connectivity]; null: every objective
+    signal_mix_objectives: Any = MISSING
     # the human-preference prior (Sec. IV-B, Remark): [K] for every agent, [N][K] per agent, or
     # {group: [K] | [N][K]} per team; null: none
     preference: Any = MISSING
@@ -46,6 +50,7 @@ class CIMORLConfig(PPOConfig):
     LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {
         "policy_signal": "j_max",
         "signal_mix": 0.0,
+        "signal_mix_objectives": None,
         "preference": None,
         "preference_coeff": 0.0,
         "spectral_coeff": 0.0,
@@ -64,6 +69,17 @@ class CIMORLConfig(PPOConfig):
                 f"algo.signal_mix={self.signal_mix} mixes the weights of "
                 f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
             )
+        objectives = self.signal_mix_objectives
+        if objectives is not None and (
+            isinstance(objectives, str)
+            or not isinstance(objectives, Sequence)
+            or not objectives
+            or any(isinstance(o, bool) or not isinstance(o, (int, str)) for o in objectives)
+        ):
+            raise ValueError(
+                "algo.signal_mix_objectives must be null or a non-empty list of objective names "
+                f"or indices, got {objectives!r}"
+            )
         check_range("algo.preference_coeff", self.preference_coeff, 0.0)
         check_range("algo.spectral_coeff", self.spectral_coeff, 0.0)
 
@@ -80,9 +96,14 @@ class CIMORL(PPOAlgorithm):
 
     config: CIMORLConfig
 
-    def __init__(self, config: CIMORLConfig, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, config: CIMORLConfig, env: EnvBase, *args: Any, **kwargs: Any) -> None:
         self.weight_mode = config.weight_mode
-        super().__init__(config, *args, **kwargs)
+        scenario = scenario_of(env)
+        #: the scenario's objective names, which algo.signal_mix_objectives may use
+        self.objective_names: tuple[str, ...] | None = (
+            None if scenario is None else tuple(scenario.objective_names)
+        )
+        super().__init__(config, env, *args, **kwargs)
         self.policy = TensorDictSequential(*[m.policy for m in self.modules.values()])
         self.transforms = [InitTracker(), *[m.primer() for m in self.modules.values()]]
 
@@ -96,6 +117,7 @@ class CIMORL(PPOAlgorithm):
             regret_kind=c.regret_kind,
             policy_signal=c.policy_signal,
             signal_mix=c.signal_mix,
+            signal_mix_objectives=self._mix_objectives(),
             rho=c.rho,
             preference=self._preference(modules.group),
             preference_coeff=c.preference_coeff,
@@ -103,6 +125,25 @@ class CIMORL(PPOAlgorithm):
             archive_points=c.archive_points,
             **self.loss_kwargs(),
         )
+
+    def _mix_objectives(self) -> list[int] | None:
+        """``algo.signal_mix_objectives`` as indices, names read from the scenario's objectives."""
+        objectives = self.config.signal_mix_objectives
+        if objectives is None:
+            return None
+        names = self.objective_names
+        indices = []
+        for o in objectives:
+            if isinstance(o, str):
+                if names is None or o not in names:
+                    known = "the env has no scenario to name them" if names is None else names
+                    raise ConfigError(
+                        f"algo.signal_mix_objectives names {o!r}, not an objective of this "
+                        f"scenario: {known} (or give indices)"
+                    )
+                o = names.index(o)
+            indices.append(int(o))
+        return indices
 
     def _preference(self, group: str) -> torch.Tensor | None:
         """The group's preference prior (``algo.preference``: one for all, or per team)."""

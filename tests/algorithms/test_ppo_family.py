@@ -8,6 +8,7 @@ from _common import SMALL_TEAMS, make_cfg
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, TransformedEnv
 
+from cimorl._utils import scenario_of
 from cimorl.algorithms import (
     CIMORL,
     MOMAPPO,
@@ -72,6 +73,18 @@ def test_signal_mix_reaches_the_loss_and_needs_the_weighted_sum():
         to_config(CIMORLConfig, {**data, "signal_mix": 0.5, "policy_signal": "j_max"})
     with pytest.raises(ConfigError, match=r"algo\.signal_mix"):
         to_config(CIMORLConfig, {**data, "signal_mix": 2.0})
+
+
+def test_signal_mix_objectives_take_the_scenario_names_or_indices():
+    _, env, algo = build("algo.signal_mix=0.3", "algo.signal_mix_objectives=[collision,-1]")
+    (loss,) = algo.losses.values()
+    names = scenario_of(env).objective_names
+    assert loss.signal_mix_objectives == (names.index("collision"), len(names) - 1)
+    with pytest.raises(ConfigError, match=r"names 'crash', not an objective of this scenario"):
+        build("algo.signal_mix=0.3", "algo.signal_mix_objectives=[crash]")
+    data = dict(make_cfg().algo)
+    with pytest.raises(ConfigError, match=r"algo\.signal_mix_objectives must be null or a non"):
+        to_config(CIMORLConfig, {**data, "signal_mix_objectives": "collision"})
 
 
 @pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "momappo"])

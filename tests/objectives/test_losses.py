@@ -433,6 +433,49 @@ def test_signal_mix_weighs_the_sum_toward_uniform_weights(setup):
             CIMORLLoss.from_modules(m, policy_signal=signal_name, signal_mix=mix)
 
 
+def test_signal_mix_objectives_mix_only_the_named_objectives(setup):
+    """signal_mix_objectives=(-2, -1): those two get (1 - l) w + l / K, the others keep w."""
+    m, td, paper = setup
+    a, archive, w = td["agents", "advantage"], paper.archive, td["agents", "weights"]
+    scale = archive.utopia - archive.nadir + archive.eps
+    mix = 0.4
+    loss = CIMORLLoss.from_modules(
+        m,
+        archive=archive,
+        policy_signal="weighted_sum",
+        signal_mix=mix,
+        signal_mix_objectives=(-2, -1),
+    )
+    assert loss.signal_mix_objectives == (K - 2, K - 1)
+    signal_w = w.clone()
+    signal_w[..., -2:] = (1 - mix) * w[..., -2:] + mix / K
+    torch.testing.assert_close(loss.team_advantage(td), (signal_w * a / scale).sum((-1, -2)))
+    # every objective named is the plain signal_mix
+    every = CIMORLLoss.from_modules(
+        m,
+        archive=archive,
+        policy_signal="weighted_sum",
+        signal_mix=mix,
+        signal_mix_objectives=list(range(K)),
+    )
+    plain = CIMORLLoss.from_modules(
+        m, archive=archive, policy_signal="weighted_sum", signal_mix=mix
+    )
+    torch.testing.assert_close(every.team_advantage(td), plain.team_advantage(td))
+    assert not torch.allclose(loss.team_advantage(td), plain.team_advantage(td))
+    assert "signal_mixed" not in loss.state_dict()  # checkpoints keep their keys
+    for objectives, message in (
+        ((K,), rf"indices in \[-{K}, {K}\) \(K={K} objectives\), got \[{K}\]"),
+        ((0, -K), r"at most once and at least one, got \[0, -" + str(K) + r"\]"),
+        ((), r"at most once and at least one, got \[\]"),
+        ("collision", r"a list of objective indices, got 'collision'"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            CIMORLLoss.from_modules(
+                m, policy_signal="weighted_sum", signal_mix=mix, signal_mix_objectives=objectives
+            )
+
+
 def test_utility_signal_is_the_gradient_direction_of_the_evaluated_utility(setup):
     """policy_signal="utility": sum_j w_jb A_jb / s_b + rho sum_ji A_ji / s_i, b the binding objective."""
     m, td, paper = setup
