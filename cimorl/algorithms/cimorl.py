@@ -35,9 +35,10 @@ class CIMORLConfig(PPOConfig):
     regret_kind: str = MISSING  # selection | paper (ParetoArchive.regret)
     policy_signal: str = MISSING  # weighted_sum | j_max (the paper) | utility, see CIMORLLoss
     signal_mix: float = MISSING  # weighted_sum's weights mixed toward uniform: (1 - l) w + l / K
-    # the objectives signal_mix mixes: scenario objective names or indices (negative from the
-    # end), e.g. [collision, connectivity]; null: every objective
-    signal_mix_objectives: Any = MISSING
+    signal_floor: float = MISSING  # weighted_sum's weights floored: max(w, f); 0: off
+    # the objectives signal_mix and signal_floor apply to: scenario objective names or indices
+    # (negative from the end), e.g. [collision, connectivity]; null: every objective
+    signal_objectives: Any = MISSING
     # the human-preference prior (Sec. IV-B, Remark): [K] for every agent, [N][K] per agent, or
     # {group: [K] | [N][K]} per team; null: none
     preference: Any = MISSING
@@ -50,7 +51,8 @@ class CIMORLConfig(PPOConfig):
     LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {
         "policy_signal": "j_max",
         "signal_mix": 0.0,
-        "signal_mix_objectives": None,
+        "signal_floor": 0.0,
+        "signal_objectives": None,
         "preference": None,
         "preference_coeff": 0.0,
         "spectral_coeff": 0.0,
@@ -69,7 +71,13 @@ class CIMORLConfig(PPOConfig):
                 f"algo.signal_mix={self.signal_mix} mixes the weights of "
                 f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
             )
-        objectives = self.signal_mix_objectives
+        check_range("algo.signal_floor", self.signal_floor, 0.0, 1.0)
+        if self.signal_floor and self.policy_signal != "weighted_sum":
+            raise ValueError(
+                f"algo.signal_floor={self.signal_floor} floors the weights of "
+                f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
+            )
+        objectives = self.signal_objectives
         if objectives is not None and (
             isinstance(objectives, str)
             or not isinstance(objectives, Sequence)
@@ -77,7 +85,7 @@ class CIMORLConfig(PPOConfig):
             or any(isinstance(o, bool) or not isinstance(o, (int, str)) for o in objectives)
         ):
             raise ValueError(
-                "algo.signal_mix_objectives must be null or a non-empty list of objective names "
+                "algo.signal_objectives must be null or a non-empty list of objective names "
                 f"or indices, got {objectives!r}"
             )
         check_range("algo.preference_coeff", self.preference_coeff, 0.0)
@@ -99,7 +107,7 @@ class CIMORL(PPOAlgorithm):
     def __init__(self, config: CIMORLConfig, env: EnvBase, *args: Any, **kwargs: Any) -> None:
         self.weight_mode = config.weight_mode
         scenario = scenario_of(env)
-        #: the scenario's objective names, which algo.signal_mix_objectives may use
+        #: the scenario's objective names, which algo.signal_objectives may use
         self.objective_names: tuple[str, ...] | None = (
             None if scenario is None else tuple(scenario.objective_names)
         )
@@ -117,7 +125,8 @@ class CIMORL(PPOAlgorithm):
             regret_kind=c.regret_kind,
             policy_signal=c.policy_signal,
             signal_mix=c.signal_mix,
-            signal_mix_objectives=self._mix_objectives(),
+            signal_floor=c.signal_floor,
+            signal_objectives=self._signal_objectives(),
             rho=c.rho,
             preference=self._preference(modules.group),
             preference_coeff=c.preference_coeff,
@@ -126,9 +135,9 @@ class CIMORL(PPOAlgorithm):
             **self.loss_kwargs(),
         )
 
-    def _mix_objectives(self) -> list[int] | None:
-        """``algo.signal_mix_objectives`` as indices, names read from the scenario's objectives."""
-        objectives = self.config.signal_mix_objectives
+    def _signal_objectives(self) -> list[int] | None:
+        """``algo.signal_objectives`` as indices, names read from the scenario's objectives."""
+        objectives = self.config.signal_objectives
         if objectives is None:
             return None
         names = self.objective_names
@@ -138,7 +147,7 @@ class CIMORL(PPOAlgorithm):
                 if names is None or o not in names:
                     known = "the env has no scenario to name them" if names is None else names
                     raise ConfigError(
-                        f"algo.signal_mix_objectives names {o!r}, not an objective of this "
+                        f"algo.signal_objectives names {o!r}, not an objective of this "
                         f"scenario: {known} (or give indices)"
                     )
                 o = names.index(o)

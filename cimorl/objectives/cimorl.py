@@ -116,10 +116,14 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             weight keeps ``lambda / K`` of the signal (the policy still acts from ``w``; the
             weight term and ``j_max`` are unchanged). 0, the default, is ``weighted_sum`` as
             above; 1 is the unweighted sum.
-        signal_mix_objectives: the objectives (indices into ``K``, negative from the end) whose
-            signal weights ``signal_mix`` mixes; the others keep ``w``. ``None``, the default:
-            every objective. ``(-2, -1)`` floors only the resource scenario's collision and
-            connectivity at ``lambda / K``, so the deliveries' signal stays the weights'.
+        signal_floor: ``f >= 0``: the ``"weighted_sum"`` signal weighs the advantages with
+            ``max(w, f)`` (after ``signal_mix``): an objective keeps ``f`` of the signal at the
+            weights that give it less, and its signal elsewhere is the weights'. 0, the
+            default: off.
+        signal_objectives: the objectives (indices into ``K``, negative from the end) that
+            ``signal_mix`` and ``signal_floor`` apply to; the others keep ``w``. ``None``, the
+            default: every objective. ``(-2, -1)`` picks the resource scenario's collision and
+            connectivity, so the deliveries' signal stays the weights'.
         **kwargs: the options of :class:`MultiObjectivePPOLoss` (``clip_epsilon``,
             ``entropy_coeff``, ``critic_coeff``, ``expert_coeff``, ``alpha``, ``use_expert``,
             ``normalize_advantage``, ``loss_critic_type``, ``reduction``).
@@ -201,7 +205,8 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         preference_coeff: float = 0.0,
         rho: float = 0.01,
         signal_mix: float = 0.0,
-        signal_mix_objectives: Sequence[int] | None = None,
+        signal_floor: float = 0.0,
+        signal_objectives: Sequence[int] | None = None,
         **kwargs: Any,
     ) -> None:
         if policy_signal not in POLICY_SIGNALS:
@@ -216,6 +221,13 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             raise ValueError(
                 f"signal_mix={signal_mix} mixes the weights of policy_signal='weighted_sum' only, "
                 f"got policy_signal={policy_signal!r}"
+            )
+        if not 0.0 <= signal_floor <= 1.0:  # also NaN
+            raise ValueError(f"signal_floor must lie in [0, 1], got {signal_floor}")
+        if signal_floor and policy_signal != "weighted_sum":
+            raise ValueError(
+                f"signal_floor={signal_floor} floors the weights of policy_signal='weighted_sum' "
+                f"only, got policy_signal={policy_signal!r}"
             )
         if not hasattr(weight_sampler, "get_dist"):
             raise ValueError(
@@ -250,12 +262,13 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         self.policy_signal = policy_signal
         self.rho = float(rho)
         self.signal_mix = float(signal_mix)
+        self.signal_floor = float(signal_floor)
         k = archive.num_objectives
-        self.signal_mix_objectives = _objective_indices(signal_mix_objectives, k)
+        self.signal_objectives = _objective_indices(signal_objectives, k)
         mixed = torch.zeros(k)  # [K]: 1 where signal_mix applies
-        mixed[list(self.signal_mix_objectives)] = 1.0
+        mixed[list(self.signal_objectives)] = 1.0
         device = self.alpha.device
-        self.register_buffer("signal_mixed", mixed.to(device), persistent=False)
+        self.register_buffer("signal_chosen", mixed.to(device), persistent=False)
         self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
         self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
         self.register_buffer("preference", checked_preference(preference, k).to(device))
@@ -389,8 +402,13 @@ class CIMORLLoss(MultiObjectivePPOLoss):
                 uniform = torch.full_like(weights, 1.0 / k)
                 if mask is not None:
                     uniform = uniform * mask.unsqueeze(-1)
-                mix = self.signal_mix * self.signal_mixed.to(weights.dtype)  # [K]: lambda or 0
+                mix = self.signal_mix * self.signal_chosen.to(weights.dtype)  # [K]: lambda or 0
                 w = weights + mix * (uniform - weights)
+            if self.signal_floor:  # max(w, f) on the chosen objectives, masked agents at zero
+                floor = (self.signal_floor * self.signal_chosen.to(weights.dtype)).expand_as(w)
+                if mask is not None:
+                    floor = floor * mask.unsqueeze(-1)
+                w = torch.maximum(w, floor)
             team = (w * advantage).sum((-1, -2))  # sum_j sum_i w_ji A_ji / s_i
         elif self.policy_signal == "utility":  # d/dJ of min_i sum_j w_ji g_ji + rho sum g
             gain = (value - nadir) / scale  # [*B, N, K]: V over the nadir, in range units
@@ -478,24 +496,24 @@ def checked_preference(preference: Tensor | None, k: int) -> Tensor:
 
 
 def _objective_indices(objectives: Sequence[int] | None, k: int) -> tuple[int, ...]:
-    """``signal_mix_objectives`` as sorted non-negative indices into ``K`` (``None``: all)."""
+    """``signal_objectives`` as sorted non-negative indices into ``K`` (``None``: all)."""
     if objectives is None:
         return tuple(range(k))
     if isinstance(objectives, (str, bytes)) or not isinstance(objectives, Sequence):
         raise ValueError(
-            f"signal_mix_objectives must be a list of objective indices, got {objectives!r}"
+            f"signal_objectives must be a list of objective indices, got {objectives!r}"
         )
     indices = []
     for i in objectives:
         if isinstance(i, bool) or not isinstance(i, int) or not -k <= i < k:
             raise ValueError(
-                f"signal_mix_objectives must hold indices in [-{k}, {k}) (K={k} objectives), "
+                f"signal_objectives must hold indices in [-{k}, {k}) (K={k} objectives), "
                 f"got {list(objectives)}"
             )
         indices.append(i % k)
     if not indices or len(set(indices)) != len(indices):
         raise ValueError(
-            f"signal_mix_objectives must name each objective at most once and at least one, "
+            f"signal_objectives must name each objective at most once and at least one, "
             f"got {list(objectives)}"
         )
     return tuple(sorted(indices))

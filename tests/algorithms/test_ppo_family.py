@@ -75,16 +75,21 @@ def test_signal_mix_reaches_the_loss_and_needs_the_weighted_sum():
         to_config(CIMORLConfig, {**data, "signal_mix": 2.0})
 
 
-def test_signal_mix_objectives_take_the_scenario_names_or_indices():
-    _, env, algo = build("algo.signal_mix=0.3", "algo.signal_mix_objectives=[collision,-1]")
+def test_signal_objectives_take_the_scenario_names_or_indices():
+    _, env, algo = build("algo.signal_mix=0.3", "algo.signal_objectives=[collision,-1]")
     (loss,) = algo.losses.values()
     names = scenario_of(env).objective_names
-    assert loss.signal_mix_objectives == (names.index("collision"), len(names) - 1)
+    assert loss.signal_objectives == (names.index("collision"), len(names) - 1)
     with pytest.raises(ConfigError, match=r"names 'crash', not an objective of this scenario"):
-        build("algo.signal_mix=0.3", "algo.signal_mix_objectives=[crash]")
+        build("algo.signal_mix=0.3", "algo.signal_objectives=[crash]")
     data = dict(make_cfg().algo)
-    with pytest.raises(ConfigError, match=r"algo\.signal_mix_objectives must be null or a non"):
-        to_config(CIMORLConfig, {**data, "signal_mix_objectives": "collision"})
+    with pytest.raises(ConfigError, match=r"algo\.signal_objectives must be null or a non"):
+        to_config(CIMORLConfig, {**data, "signal_objectives": "collision"})
+    _, _, algo = build("algo.signal_floor=0.1", "algo.signal_objectives=[connectivity]")
+    (loss,) = algo.losses.values()
+    assert loss.signal_floor == 0.1 and loss.signal_objectives == (len(names) - 1,)
+    with pytest.raises(ConfigError, match=r"algo\.signal_floor=0\.1 floors the weights of"):
+        to_config(CIMORLConfig, {**data, "signal_floor": 0.1, "policy_signal": "j_max"})
 
 
 @pytest.mark.parametrize("algo", ["cimorl", "cimorl_no_sync", "momappo"])

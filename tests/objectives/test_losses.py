@@ -433,8 +433,8 @@ def test_signal_mix_weighs_the_sum_toward_uniform_weights(setup):
             CIMORLLoss.from_modules(m, policy_signal=signal_name, signal_mix=mix)
 
 
-def test_signal_mix_objectives_mix_only_the_named_objectives(setup):
-    """signal_mix_objectives=(-2, -1): those two get (1 - l) w + l / K, the others keep w."""
+def test_signal_objectives_mix_only_the_named_objectives(setup):
+    """signal_objectives=(-2, -1): those two get (1 - l) w + l / K, the others keep w."""
     m, td, paper = setup
     a, archive, w = td["agents", "advantage"], paper.archive, td["agents", "weights"]
     scale = archive.utopia - archive.nadir + archive.eps
@@ -444,9 +444,9 @@ def test_signal_mix_objectives_mix_only_the_named_objectives(setup):
         archive=archive,
         policy_signal="weighted_sum",
         signal_mix=mix,
-        signal_mix_objectives=(-2, -1),
+        signal_objectives=(-2, -1),
     )
-    assert loss.signal_mix_objectives == (K - 2, K - 1)
+    assert loss.signal_objectives == (K - 2, K - 1)
     signal_w = w.clone()
     signal_w[..., -2:] = (1 - mix) * w[..., -2:] + mix / K
     torch.testing.assert_close(loss.team_advantage(td), (signal_w * a / scale).sum((-1, -2)))
@@ -456,14 +456,31 @@ def test_signal_mix_objectives_mix_only_the_named_objectives(setup):
         archive=archive,
         policy_signal="weighted_sum",
         signal_mix=mix,
-        signal_mix_objectives=list(range(K)),
+        signal_objectives=list(range(K)),
     )
     plain = CIMORLLoss.from_modules(
         m, archive=archive, policy_signal="weighted_sum", signal_mix=mix
     )
     torch.testing.assert_close(every.team_advantage(td), plain.team_advantage(td))
     assert not torch.allclose(loss.team_advantage(td), plain.team_advantage(td))
-    assert "signal_mixed" not in loss.state_dict()  # checkpoints keep their keys
+    assert "signal_chosen" not in loss.state_dict()  # checkpoints keep their keys
+    # signal_floor: max(w, f) on the chosen objectives only
+    floored = CIMORLLoss.from_modules(
+        m, archive=archive, policy_signal="weighted_sum", signal_floor=0.3, signal_objectives=[-1]
+    )
+    signal_w = w.clone()
+    signal_w[..., -1] = w[..., -1].clamp_min(0.3)
+    assert (w[..., -1] < 0.3).any() and (w[..., -1] > 0.3).any()  # both sides of the floor
+    torch.testing.assert_close(floored.team_advantage(td), (signal_w * a / scale).sum((-1, -2)))
+    for kwargs, message in (
+        (dict(signal_floor=1.5), r"signal_floor must lie in \[0, 1\], got 1\.5"),
+        (
+            dict(signal_floor=0.1, policy_signal="j_max"),
+            r"signal_floor=0\.1 floors the weights of policy_signal='weighted_sum' only",
+        ),
+    ):
+        with pytest.raises(ValueError, match=message):
+            CIMORLLoss.from_modules(m, **{"policy_signal": "weighted_sum", **kwargs})
     for objectives, message in (
         ((K,), rf"indices in \[-{K}, {K}\) \(K={K} objectives\), got \[{K}\]"),
         ((0, -K), r"at most once and at least one, got \[0, -" + str(K) + r"\]"),
@@ -472,7 +489,7 @@ def test_signal_mix_objectives_mix_only_the_named_objectives(setup):
     ):
         with pytest.raises(ValueError, match=message):
             CIMORLLoss.from_modules(
-                m, policy_signal="weighted_sum", signal_mix=mix, signal_mix_objectives=objectives
+                m, policy_signal="weighted_sum", signal_mix=mix, signal_objectives=objectives
             )
 
 

@@ -20,7 +20,8 @@ policy_signal: weighted_sum
 # weighted_sum's weights mixed toward uniform, (1 - l) w + l / K: every objective keeps l / K of
 # the signal at every weight (the policy still acts from w); 0: off
 signal_mix: 0.0
-signal_mix_objectives: null  # the objectives signal_mix mixes (names or indices); null: all
+signal_floor: 0.0  # weighted_sum's weights floored, max(w, f): an objective keeps f of the signal
+signal_objectives: null  # what signal_mix and signal_floor apply to (names or indices); null: all
 # the human-preference prior (Sec. IV-B, Remark): pulls the Dirichlet mean toward a preference,
 # [K] for every agent, [N][K] per agent or {team_0: [K], ...} per team; off while the coeff is 0
 preference: null
