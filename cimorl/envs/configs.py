@@ -42,6 +42,10 @@ class ResourceAssignmentConfig:
     max_steps: int = 250
     sensing_radius: float = 1.0  # rho: who an agent sees
     comm_range: float = 1.0  # who an agent hears (the adjacency S)
+    # a link guard in each vehicle's controller: beyond this distance from its nearest sensed
+    # teammate, a reference that leads farther from it is replaced by that teammate's position
+    # (the scripted controller's rule, applied to any policy's action); None: off (the paper)
+    keep_range: float | None = None
     # reward constants (Appendix)
     rw_delivery: float = 15.0  # RW_ik
     consumer_radius: float = 0.2  # R_k
@@ -85,6 +89,16 @@ class ResourceAssignmentConfig:
         for name in ("sensing_radius", "comm_range", "consumer_radius", "collision_radius"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        reach = min(self.sensing_radius, self.comm_range)
+        if self.keep_range is not None and (
+            isinstance(self.keep_range, bool)
+            or not isinstance(self.keep_range, numbers.Real)
+            or not 0 < self.keep_range < reach
+        ):
+            raise ValueError(
+                f"keep_range must be None or a number in (0, min(sensing_radius, comm_range) = "
+                f"{reach}) (a link is kept before it breaks), got {self.keep_range!r}"
+            )
         if (self.supply is None) != (self.demand is None):
             raise ValueError("give both 'supply' and 'demand', or neither (then they are drawn)")
         check_sizes(type(self).__name__, *self.estimated_bytes(), "n_agents or n_consumers")

@@ -26,7 +26,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["AttackDefendHeuristic", "ResourceHeuristic"]
+__all__ = ["AttackDefendHeuristic", "ResourceHeuristic", "keep_in_range"]
 
 _EPS = 1e-9
 
@@ -58,6 +58,31 @@ def _avoid(
     push = (_unit(mate_rel) * ((1.0 - dist / radius) * close).unsqueeze(-1)).sum(-2)
     away = position + step * _unit(push)
     return torch.where(close.any(-1, keepdim=True), away, reference)
+
+
+def keep_in_range(
+    position: torch.Tensor,
+    reference: torch.Tensor,
+    mate_rel: torch.Tensor,
+    mate_mask: torch.Tensor,
+    keep_range: float,
+) -> torch.Tensor:
+    """``reference``, or the nearest sensed teammate's position where the reference would take
+    the agent farther from it while it is already beyond ``keep_range`` (the last link kept).
+
+    ``position``, ``reference`` ``[*B, n, d]``; ``mate_rel`` ``[*B, n, m, d]`` = p_i - p_j,
+    ``mate_mask`` ``[*B, n, m]`` (the teammates i senses). With no teammate sensed, or a NaN
+    reference, the reference is kept.
+    """
+    mate_dist = mate_rel.norm(dim=-1).masked_fill(~mate_mask, float("inf"))
+    near_dist, near = mate_dist.min(-1, keepdim=True)  # [*B, n, 1]
+    near_rel = mate_rel.gather(
+        -2, near.unsqueeze(-1).expand(*near.shape, mate_rel.shape[-1])
+    ).squeeze(-2)  # p_i - p_j of the nearest sensed teammate j
+    mate_pos = position - near_rel
+    leaving = (reference - mate_pos).norm(dim=-1, keepdim=True) > near_dist
+    stretched = torch.isfinite(near_dist) & (near_dist > keep_range) & leaving
+    return torch.where(stretched, mate_pos, reference)
 
 
 class ResourceHeuristic(TensorDictModuleBase):
@@ -193,15 +218,7 @@ class ResourceHeuristic(TensorDictModuleBase):
         reference = torch.where(wanted.any(-1, keepdim=True), target, idle)
 
         if self.keep_range is not None:
-            mate_dist = mate_rel.norm(dim=-1).masked_fill(~mate_mask, float("inf"))
-            near_dist, near = mate_dist.min(-1, keepdim=True)  # [*B, N, 1]
-            near_rel = mate_rel.gather(
-                -2, near.unsqueeze(-1).expand(*near.shape, mate_rel.shape[-1])
-            ).squeeze(-2)  # p_i - p_j of the nearest sensed teammate j
-            mate_pos = position - near_rel
-            leaving = (reference - mate_pos).norm(dim=-1, keepdim=True) > near_dist
-            stretched = torch.isfinite(near_dist) & (near_dist > self.keep_range) & leaving
-            reference = torch.where(stretched, mate_pos, reference)
+            reference = keep_in_range(position, reference, mate_rel, mate_mask, self.keep_range)
 
         reference = _avoid(
             position, reference, mate_rel, mate_mask, self.avoid_radius, self.avoid_step

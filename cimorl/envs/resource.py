@@ -26,7 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 from cimorl.envs._common import motion, scenario_from
 from cimorl.envs._geometry import PairDifference, PairSum
 from cimorl.envs.configs import ResourceAssignmentConfig
-from cimorl.envs.heuristics import ResourceHeuristic
+from cimorl.envs.heuristics import ResourceHeuristic, keep_in_range
 from cimorl.envs.pettingzoo_env import ScenarioParallelEnv
 from cimorl.envs.scenario import LeafSpec, Scenario, check_single
 from cimorl.envs.torchrl_env import ScenarioEnv
@@ -381,11 +381,41 @@ class ResourceAssignmentScenario(Scenario):
         new, match, rel, dist = self._events(state, *self._move(state, actions))
         return (new, *self._outputs(state, new, match, rel, dist))
 
+    @property
+    def guarded(self) -> bool:
+        return self.config.keep_range is not None
+
+    def guard(
+        self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]
+    ) -> Mapping[str, torch.Tensor]:
+        """With ``keep_range``: each agent's reference, or its nearest sensed teammate's position
+        where the reference would stretch that last link beyond ``keep_range``
+        (:func:`~cimorl.envs.heuristics.keep_in_range`, from what the agent senses)."""
+        if not self.guarded:
+            return actions
+        c = self.config
+        n, pos = c.n_agents, state["pos"]
+        mate_rel, mate_dist = self._teammates(pos)  # [*B, N(N-1), d], [*B, N(N-1)]
+        mate_dist = self._absent_far(state, mate_dist.unflatten(-1, (n, n - 1)))
+        mask = mate_dist < c.sensing_radius  # [*B, N, N-1]: the observation's teammates
+        reference = actions["agents"]
+        kept = keep_in_range(
+            pos.to(reference.dtype),
+            reference,
+            mate_rel.unflatten(-2, (n, n - 1)).to(reference.dtype),
+            mask,
+            c.keep_range,
+        )
+        return {**actions, "agents": kept}
+
     def _move(
         self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The motion of :meth:`dynamics` as plain tensors ``(pos, vel, step_count)``."""
-        pos, vel = self.pd(state["pos"], state["vel"], actions["agents"].clamp(-1.0, 1.0))
+        reference = actions["agents"].clamp(-1.0, 1.0)
+        if self.guarded:
+            reference = self.guard(state, {"agents": reference})["agents"]
+        pos, vel = self.pd(state["pos"], state["vel"], reference)
         return pos, vel, state["step_count"] + 1
 
     def _events(

@@ -209,6 +209,22 @@ class Scenario(abc.ABC):
         ``actions`` holds each group's position references ``[*B, n, dim]`` (clipped to [-1, 1]).
         """
 
+    def guard(
+        self, state: TensorDictBase, actions: Mapping[str, torch.Tensor]
+    ) -> Mapping[str, torch.Tensor]:
+        """The references each vehicle's own controller flies to: ``actions`` here.
+
+        A scenario with a safety layer in the vehicles (the resource scenario's ``keep_range``)
+        returns them corrected from each vehicle's own sensing; :meth:`dynamics` and the MAVLink
+        face both fly the guarded references.
+        """
+        return actions
+
+    @property
+    def guarded(self) -> bool:
+        """Whether :meth:`guard` can change an action (``False``: the identity, skipped)."""
+        return False
+
     @abc.abstractmethod
     def events(self, state: TensorDictBase, moved: TensorDictBase) -> TensorDict:
         """The next full state, from ``state`` and its motion ``moved`` (``pos``, ``vel``,

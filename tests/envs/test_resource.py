@@ -217,6 +217,7 @@ def test_adjacency_has_no_self_loops_and_is_symmetric():
         {"n_agents": 2, "n_resources": 1, "n_consumers": 1},
         {"n_agents": 8, "n_consumers": 3, "dim": 3},
         {"max_supply": 3, "terminate_on_completion": True},
+        {"keep_range": 0.9},
     ],
 )
 def test_check_env_specs(options):
@@ -332,6 +333,40 @@ def test_actions_are_clipped_and_bad_actions_raise():
     with pytest.raises(ValueError, match=r"shape \(2, 5, 3\), expected \(2, 5, 2\)"):
         env.scenario.validate_actions({"agents": bad_action}, env.batch_size)
     del bad
+
+
+def test_keep_range_keeps_the_last_link_from_what_the_agent_senses():
+    """keep_range: a reference that stretches the last sensed link is replaced by the teammate."""
+    guarded, plain = small_scenario(keep_range=0.5), small_scenario()
+    # agent 0 at 0.6 from agent 1 (its only sensed teammate), agent 2 at 0.95 from agent 1
+    state = make_state(
+        [[0.0, 0.0], [0.6, 0.0], [1.55, 0.0]], [[0.0, 0.8], [-0.8, 0.0]], [[1, 0]] * 3, [[1, 0]] * 2
+    )
+    away = {"agents": torch.tensor([[[-0.9, 0.0], [0.6, 0.3], [1.55, 0.0]]])}
+    kept = guarded.guard(state, away)["agents"]
+    # 0 flies away from 1 beyond 0.5: sent to 1; 1 (0.6 from 0, moving sideways, nearer to
+    # nothing farther) would leave its nearest teammate 0: sent to 0; 2 holds (not leaving)
+    torch.testing.assert_close(kept[0, 0], torch.tensor([0.6, 0.0]))
+    torch.testing.assert_close(kept[0, 1], torch.tensor([0.0, 0.0]))
+    torch.testing.assert_close(kept[0, 2], away["agents"][0, 2])
+    toward = {"agents": torch.tensor([[[0.3, 0.0], [0.6, 0.0], [1.2, 0.0]]])}
+    torch.testing.assert_close(guarded.guard(state, toward)["agents"], toward["agents"])
+    # beyond sensing (1.0) nobody is kept: agent 0 alone with a far teammate flies where told
+    alone = make_state(
+        [[0.0, 0.0], [1.2, 0.0], [2.4, 0.0]], [[0.0, 0.8], [-0.8, 0.0]], [[1, 0]] * 3, [[1, 0]] * 2
+    )
+    torch.testing.assert_close(guarded.guard(alone, away)["agents"], away["agents"])
+    # the guard is what the dynamics fly; off (the default) they fly the action itself
+    assert plain.guard(state, away) is away and not plain.guarded and guarded.guarded
+    torch.testing.assert_close(
+        guarded.dynamics(state, away)["pos"], plain.dynamics(state, {"agents": kept})["pos"]
+    )
+    assert not torch.allclose(
+        guarded.dynamics(state, away)["pos"], plain.dynamics(state, away)["pos"]
+    )
+    for bad in (0.0, 1.0, True, "0.5"):
+        with pytest.raises(ValueError, match=r"keep_range must be None or a number in \(0, "):
+            ResourceAssignmentConfig(keep_range=bad)
 
 
 def test_bad_options_and_states_raise_clearly():
