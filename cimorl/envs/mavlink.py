@@ -343,6 +343,8 @@ class MAVLinkSwarmEnv(EnvBase):
             raise RuntimeError("step() called before reset()")
         entered = time.monotonic()
         action = self._actions(tensordict)  # [V, dim], NaN kept for the failsafe
+        if sc.guarded:  # the vehicles' own guard (keep_range), from the measured state
+            action = self._guarded(prev, action)
         now = self.swarm.poll()
         measured = self.swarm.measured()  # [V, 6]
         here = measured[:, :3]
@@ -429,6 +431,14 @@ class MAVLinkSwarmEnv(EnvBase):
                 )
             rows.append(action.detach().double().cpu())
         return torch.cat(rows, 0)
+
+    def _guarded(self, state: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """``Scenario.guard`` on the stacked actions ``[V, dim]`` of one state (group-major)."""
+        sc = self.scenario
+        n, dtype = sc.group_size, state["pos"].dtype
+        groups = {g: action[i * n : (i + 1) * n].to(dtype) for i, g in enumerate(sc.group_names)}
+        kept = sc.guard(state, groups)
+        return torch.cat([kept[g].to(action.dtype) for g in sc.group_names], 0)
 
     def _output(
         self,

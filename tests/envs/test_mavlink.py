@@ -256,6 +256,24 @@ def test_vehicles_closer_than_the_safety_radius_hold_only_while_closing_in():
     assert not out["agents", "holding"].any()
 
 
+def test_the_scenario_guard_bends_the_setpoints_as_in_simulation():
+    """env.options.keep_range: the vehicles fly the guarded references, as the scenario does."""
+    env = MAVLinkSwarmEnv.with_simulator(
+        "resource", seed=0, config=MAVLinkConfig(**NO_FLY), keep_range=0.01, **OPTIONS
+    )
+    OPEN.append(env)
+    env.reset()
+    here = hold_still(env)
+    away = ((here - here.mean(0, keepdim=True)) * 10).clamp(-1, 1)  # everyone flies apart
+    kept = env.scenario.guard(env.state, {"agents": away.to(here.dtype)})["agents"]
+    assert not torch.allclose(kept, away)  # some vehicle keeps its last link
+    step(env, away)
+    expected = env.arena.to_ned(kept.double())
+    torch.testing.assert_close(
+        env.simulator.target[:, :2], expected[:, :2].to(env.simulator.target.dtype)
+    )
+
+
 def test_a_nan_action_holds_that_vehicle_and_raises_nothing():
     env = make_env()
     env.reset()
