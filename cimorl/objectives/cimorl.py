@@ -265,10 +265,11 @@ class CIMORLLoss(MultiObjectivePPOLoss):
         self.signal_floor = float(signal_floor)
         k = archive.num_objectives
         self.signal_objectives = _objective_indices(signal_objectives, k)
-        mixed = torch.zeros(k)  # [K]: 1 where signal_mix applies
-        mixed[list(self.signal_objectives)] = 1.0
+        # [K]: 1 where signal_mix / signal_floor apply; a plain tensor, not a buffer, so that the
+        # loss's buffers (what a checkpoint must hold) are the same with or without the options
+        self._signal_chosen = torch.zeros(k)
+        self._signal_chosen[list(self.signal_objectives)] = 1.0
         device = self.alpha.device
-        self.register_buffer("signal_chosen", mixed.to(device), persistent=False)
         self.register_coeff_buffer("weights_coeff", float(weights_coeff), device=device)
         self.register_coeff_buffer("regret_coeff", float(regret_coeff), device=device)
         self.register_buffer("preference", checked_preference(preference, k).to(device))
@@ -402,10 +403,10 @@ class CIMORLLoss(MultiObjectivePPOLoss):
                 uniform = torch.full_like(weights, 1.0 / k)
                 if mask is not None:
                     uniform = uniform * mask.unsqueeze(-1)
-                mix = self.signal_mix * self.signal_chosen.to(weights.dtype)  # [K]: lambda or 0
+                mix = self.signal_mix * self._signal_chosen.to(weights)  # [K]: lambda or 0
                 w = weights + mix * (uniform - weights)
             if self.signal_floor:  # max(w, f) on the chosen objectives, masked agents at zero
-                floor = (self.signal_floor * self.signal_chosen.to(weights.dtype)).expand_as(w)
+                floor = (self.signal_floor * self._signal_chosen.to(weights)).expand_as(w)
                 if mask is not None:
                     floor = floor * mask.unsqueeze(-1)
                 w = torch.maximum(w, floor)

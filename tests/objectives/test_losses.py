@@ -463,7 +463,9 @@ def test_signal_objectives_mix_only_the_named_objectives(setup):
     )
     torch.testing.assert_close(every.team_advantage(td), plain.team_advantage(td))
     assert not torch.allclose(loss.team_advantage(td), plain.team_advantage(td))
-    assert "signal_chosen" not in loss.state_dict()  # checkpoints keep their keys
+    # checkpoints written without the options load: the loss's buffers are the same
+    assert dict(loss.named_buffers()).keys() == dict(plain.named_buffers()).keys()
+    assert loss.state_dict().keys() == plain.state_dict().keys()
     # signal_floor: max(w, f) on the chosen objectives only
     floored = CIMORLLoss.from_modules(
         m, archive=archive, policy_signal="weighted_sum", signal_floor=0.3, signal_objectives=[-1]
