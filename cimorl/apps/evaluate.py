@@ -69,7 +69,24 @@ def _app(cfg: DictConfig) -> None:
         if cfg.device is not None:
             overrides["device"] = cfg.device
         ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
-        r = evaluate_checkpoint(cfg.checkpoint, out, ref_point=ref, plots=cfg.plots, **overrides)
+        if cfg.env_options is not None and not isinstance(cfg.env_options, Mapping):
+            raise ConfigError(
+                "env_options must be a mapping of scenario options (e.g. "
+                f"env_options={{keep_range: 0.9}}) or null, got {cfg.env_options!r}"
+            )
+        env_options = (
+            None
+            if cfg.env_options is None
+            else OmegaConf.to_container(cfg.env_options, resolve=True)
+        )
+        r = evaluate_checkpoint(
+            cfg.checkpoint,
+            out,
+            ref_point=ref,
+            plots=cfg.plots,
+            env_options=env_options,
+            **overrides,
+        )
         scaling = None
         if cfg.team_sizes is not None:
             scaling = evaluate_team_sizes(
@@ -151,6 +168,11 @@ def _training_defaults() -> dict[str, Any]:
 
 def _scripted(cfg: DictConfig, out: Path) -> dict[str, Any]:
     """``policy=scripted``: the scripted controller of ``cfg.env`` (no checkpoint)."""
+    if cfg.env_options is not None:
+        raise ConfigError(
+            "env_options= is for a checkpoint (options over its run's env); with "
+            "policy=scripted set the env's own, e.g. +env.options.keep_range=0.9"
+        )
     refused = [k for k in ("checkpoint", "team_sizes", "actions") if cfg[k] is not None]
     if refused:
         raise ConfigError(

@@ -8,6 +8,7 @@ defaults:
 policy: checkpoint   # checkpoint | scripted (the scenario's scripted controller, no checkpoint)
 checkpoint: null     # path of a checkpoint.pt written by cimorl-train (policy=checkpoint)
 script: null         # policy=scripted: controller arguments to override, e.g. script={preference: 0.5} (resource: a weight-aware script)
+env_options: null    # a checkpoint: scenario options over its run's, e.g. env_options={keep_range: 0.9} (the link guard); policy=scripted sets env.options.* instead
 out: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
 # null below: a checkpoint's run settings; with policy=scripted, cimorl-train's defaults
 eval_weights: null   # the first N of w*; null: the run's experiment.eval_weights

@@ -106,13 +106,20 @@ def run_bounds(
 
 
 def bounds_on_starts(
-    state: dict[str, Any], saved: Any, make_env: Any, seed: int, weights: int, episodes: int
+    state: dict[str, Any],
+    saved: Any,
+    make_env: Any,
+    seed: int,
+    weights: int,
+    episodes: int,
+    *,
+    same_env: bool = True,
 ) -> tuple[ReturnBounds, bool]:
     """The bounds of ``weights x episodes`` starts from ``seed``: the run's own when it measured
-    them (:func:`run_bounds`), else the random and scripted levels measured here
-    (:func:`~cimorl.training.bounds.compute_bounds` on ``make_env``); and whether they are the
-    run's."""
-    bounds = run_bounds(state, saved, seed, weights, episodes)
+    them (:func:`run_bounds`) on the same env (``same_env``), else the random and scripted levels
+    measured here (:func:`~cimorl.training.bounds.compute_bounds` on ``make_env``); and whether
+    they are the run's."""
+    bounds = run_bounds(state, saved, seed, weights, episodes) if same_env else None
     if bounds is not None:
         return bounds, True
     measured = compute_bounds(
@@ -155,6 +162,7 @@ def evaluate_checkpoint(
     *,
     ref_point: list[float] | None = None,
     plots: bool = True,
+    env_options: Mapping[str, Any] | None = None,
     **overrides: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; write ``metrics.json`` and the plots of :data:`FILES` to ``out_dir``.
@@ -177,6 +185,9 @@ def evaluate_checkpoint(
             random policy).
         plots: ``False`` writes ``metrics.json`` only (every ``files`` entry ``None``): the
             figures are most of a small evaluation's time.
+        env_options: scenario options set over the run's ``env.options`` for this evaluation,
+            e.g. ``{"keep_range": 0.9}`` (the resource vehicles' link guard on a policy trained
+            without it); the random and scripted levels are then measured on that env.
         **overrides: ``experiment.*`` fields of the run's config (:data:`OVERRIDABLE`), e.g.
             ``eval_weights=64``, ``eval_seed=3``, ``eval_episodes=4``, ``device="cpu"``.
 
@@ -213,6 +224,14 @@ def evaluate_checkpoint(
         if key not in OVERRIDABLE:
             raise ConfigError(f"unknown evaluation option {key!r}; options: {list(OVERRIDABLE)}")
         cfg.experiment[key] = value
+    if env_options:
+        if not isinstance(env_options, Mapping):
+            raise ConfigError(
+                f"env_options must be a mapping of scenario options (e.g. "
+                f"{{'keep_range': 0.9}}), got {env_options!r}"
+            )
+        options = OmegaConf.to_container(cfg.env.get("options") or OmegaConf.create({}))
+        cfg.env.options = {**options, **dict(env_options)}
     x = cfg.experiment
     if x.eval_episodes < 1:
         raise ConfigError(f"eval_episodes must be >= 1 (starts per weight), got {x.eval_episodes}")
@@ -228,14 +247,24 @@ def evaluate_checkpoint(
     saved_bounds = ReturnBounds.from_dict(state["run"]["bounds"])  # [K] each: K before any build
     ref_point = validate_ref_point(ref_point, len(saved_bounds.low), where="ref_point")
     make_env = make_env_factory(cfg.env, x.device)
-    algorithm = load_policy(state, make_env(1, x.eval_seed), device=x.device)
+    try:
+        probe = make_env(1, x.eval_seed)
+    except (TypeError, ValueError) as err:  # an unknown or bad option of env_options
+        raise ConfigError(f"env_options={dict(env_options or {})}: {err}") from None
+    algorithm = load_policy(state, probe, device=x.device)
     if not 1 <= x.eval_weights <= algorithm.archive.weights.shape[0]:
         raise ConfigError(
             f"eval_weights ({x.eval_weights}) must lie in 1..{algorithm.archive.weights.shape[0]} "
             "(the evaluation weights are the first points of w*)"
         )
     bounds, the_runs = bounds_on_starts(  # the run's own config: what it measured on
-        state, saved, make_env, x.eval_seed, x.eval_weights, x.eval_episodes
+        state,
+        saved,
+        make_env,
+        x.eval_seed,
+        x.eval_weights,
+        x.eval_episodes,
+        same_env=not env_options,
     )
     bounds_source = (
         "the run's, measured on the same starts"
@@ -320,6 +349,7 @@ def evaluate_checkpoint(
         "frames": state["run"]["frames"],
         "iterations": state["run"]["iteration"],
         "policy": "checkpoint",
+        "env_options": dict(env_options or {}),
         "eval_seed": x.eval_seed,
         "eval_episodes": x.eval_episodes,
         "eval_actions": actions,

@@ -108,6 +108,9 @@ class EvalConfig:
     checkpoint: str | None = MISSING  # a checkpoint.pt written by cimorl-train (policy=checkpoint)
     env: EnvConfig = MISSING  # policy=scripted: the env, as cimorl-train takes it
     script: Any = MISSING  # policy=scripted: controller arguments (a mapping; Any: Hydra sets a dict over null)
+    env_options: Any = (
+        MISSING  # a checkpoint: scenario options over its env's, e.g. {keep_range: 0.9}
+    )
     out: str = MISSING  # output dir (also Hydra's run dir)
     eval_weights: int | None = MISSING  # the first N of w*; null: the run's experiment.eval_weights
     episodes: int | None = MISSING  # starts per weight; null: the run's final_eval_episodes

@@ -307,6 +307,8 @@ def test_cimorl_eval_policy_scripted_takes_the_env_group(tmp_path, monkeypatch, 
         (["policy=scripted", "script=3"], "script must be a mapping"),
         (["checkpoint=x.pt", "script={preference: 1}"], "is for policy=scripted"),
         (["env=attack_defend", "checkpoint=x.pt"], "is for policy=scripted"),
+        (["policy=scripted", "env_options={keep_range: 0.9}"], "env_options= is for a checkpoint"),
+        (["checkpoint=x.pt", "env_options=3"], "env_options must be a mapping"),
         ([], "checkpoint is required"),
     ):
         caplog.clear()
@@ -327,3 +329,20 @@ def test_other_starts_of_a_checkpoint_get_bounds_measured_on_them(checkpoints, t
     assert run["bounds_source"].startswith("the run's") and run["eval_episodes"] == 2
     assert other["bounds_source"].startswith("measured") and other["eval_episodes"] == 3
     assert other["bounds"]["low"] != run["bounds"]["low"]
+
+
+def test_env_options_evaluate_a_checkpoint_with_the_link_guard(checkpoints, tmp_path):
+    """env_options={keep_range: d}: the guard flies the policy, the levels are measured anew."""
+    run = evaluate_checkpoint(checkpoints["cimorl"], tmp_path / "a", plots=False)
+    guarded = evaluate_checkpoint(
+        checkpoints["cimorl"], tmp_path / "b", plots=False, env_options={"keep_range": 0.2}
+    )
+    assert run["env_options"] == {} and guarded["env_options"] == {"keep_range": 0.2}
+    assert guarded["bounds_source"].startswith("measured")
+    assert not np.allclose(guarded["returns"], run["returns"])  # the guard bent some actions
+    saved = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert saved["env_options"] == {"keep_range": 0.2}
+    with pytest.raises(ConfigError, match=r"env_options=\{'keep_range': 5\.0\}: .*keep_range"):
+        evaluate_checkpoint(
+            checkpoints["cimorl"], tmp_path / "c", plots=False, env_options={"keep_range": 5.0}
+        )
