@@ -149,6 +149,12 @@ def _stability(algorithm: Any, make_env: Any, cfg: Any) -> dict[str, Any]:
     modules = groups[0]
     if modules.weights.mode not in ("full", "no_clust"):
         return {"skipped": f"weight mode {modules.weights.mode!r} has no weight dynamics"}
+    reference = getattr(modules.networks.head, "reference", "absolute")
+    if reference != "absolute":  # model=relative (the guided recipes): not Theorem 2's loop
+        return {
+            "skipped": f"the policy's action reference is {reference!r}: the certificate covers "
+            "an absolute position reference (docs/stability.md)"
+        }
     env = make_env(2, cfg.experiment.eval_seed)
     if getattr(scenario_of(env), "pd", None) is None:
         return {"skipped": "the env has no cimorl scenario with PD dynamics (wrapped PettingZoo)"}

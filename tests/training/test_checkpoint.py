@@ -99,3 +99,15 @@ def test_a_failed_write_keeps_the_previous_checkpoint_and_leaves_no_temporary(tm
     with pytest.raises(RuntimeError, match="disk gone"):
         save_checkpoint(path, {"config": {}, "algorithm": Unpicklable(), "run": {}})
     assert path.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
+
+
+def test_the_stability_step_skips_a_relative_action_reference():
+    """A model=relative policy (the guided recipes) is evaluated: its certificate is skipped."""
+    from cimorl.algorithms import build_algorithm
+    from cimorl.training import make_env_factory
+    from cimorl.training.checkpoint_eval import _stability
+
+    cfg = make_cfg("model=relative", "env.options.n_agents=3", "env.options.n_consumers=2")
+    make_env = make_env_factory(cfg.env)
+    algo = build_algorithm(cfg.algo, make_env(2, 0), cfg.model, seed=0)
+    assert "action reference is 'relative'" in _stability(algo, make_env, cfg)["skipped"]
