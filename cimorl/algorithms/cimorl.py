@@ -65,18 +65,14 @@ class CIMORLConfig(PPOConfig):
         check_range("algo.regret_coeff", self.regret_coeff, 0.0)
         check_choice("algo.regret_kind", self.regret_kind, ("selection", "paper"))
         check_choice("algo.policy_signal", self.policy_signal, POLICY_SIGNALS)
-        check_range("algo.signal_mix", self.signal_mix, 0.0, 1.0)
-        if self.signal_mix and self.policy_signal != "weighted_sum":
-            raise ValueError(
-                f"algo.signal_mix={self.signal_mix} mixes the weights of "
-                f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
-            )
-        check_range("algo.signal_floor", self.signal_floor, 0.0, 1.0)
-        if self.signal_floor and self.policy_signal != "weighted_sum":
-            raise ValueError(
-                f"algo.signal_floor={self.signal_floor} floors the weights of "
-                f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
-            )
+        for name, verb in (("signal_mix", "mixes"), ("signal_floor", "floors")):
+            value = getattr(self, name)
+            check_range(f"algo.{name}", value, 0.0, 1.0)
+            if value and self.policy_signal != "weighted_sum":
+                raise ValueError(
+                    f"algo.{name}={value} {verb} the weights of "
+                    f"algo.policy_signal=weighted_sum only, got {self.policy_signal!r}"
+                )
         objectives = self.signal_objectives
         if objectives is not None and (
             isinstance(objectives, str)

@@ -215,20 +215,17 @@ class CIMORLLoss(MultiObjectivePPOLoss):
             )
         if not rho >= 0:  # also NaN
             raise ValueError(f"rho must be >= 0, got {rho}")
-        if not 0.0 <= signal_mix <= 1.0:  # also NaN
-            raise ValueError(f"signal_mix must lie in [0, 1], got {signal_mix}")
-        if signal_mix and policy_signal != "weighted_sum":
-            raise ValueError(
-                f"signal_mix={signal_mix} mixes the weights of policy_signal='weighted_sum' only, "
-                f"got policy_signal={policy_signal!r}"
-            )
-        if not 0.0 <= signal_floor <= 1.0:  # also NaN
-            raise ValueError(f"signal_floor must lie in [0, 1], got {signal_floor}")
-        if signal_floor and policy_signal != "weighted_sum":
-            raise ValueError(
-                f"signal_floor={signal_floor} floors the weights of policy_signal='weighted_sum' "
-                f"only, got policy_signal={policy_signal!r}"
-            )
+        for name, value, verb in (
+            ("signal_mix", signal_mix, "mixes"),
+            ("signal_floor", signal_floor, "floors"),
+        ):
+            if not 0.0 <= value <= 1.0:  # also NaN
+                raise ValueError(f"{name} must lie in [0, 1], got {value}")
+            if value and policy_signal != "weighted_sum":
+                raise ValueError(
+                    f"{name}={value} {verb} the weights of policy_signal='weighted_sum' only, "
+                    f"got policy_signal={policy_signal!r}"
+                )
         if not hasattr(weight_sampler, "get_dist"):
             raise ValueError(
                 "weight_sampler must build the Dirichlet with get_dist(tensordict) (a "
