@@ -8,7 +8,8 @@
 # 0.0239 +- 0.0062 without; docs/benchmarks.md, "Keeping the guide's share"). For the largest
 # front add algo.expert.preference=0.25 algo.expert.ratio_floor=0.25: HV 2.80e-3 on seeds 0-4
 # (2.1x the script's), but a broken link at one evaluation weight on two seeds ("A floor under
-# the guide's weight ratio").
+# the guide's weight ratio"); +env.options.keep_range=0.9 (a link guard in the vehicles) holds
+# the links on four seeds of five at HV 2.52e-3 ("A guard on the last link").
 defaults:
   - override /algo: cimorl_guided
   - override /model: relative
