@@ -69,16 +69,9 @@ def _app(cfg: DictConfig) -> None:
         if cfg.device is not None:
             overrides["device"] = cfg.device
         ref = None if cfg.ref_point is None else OmegaConf.to_container(cfg.ref_point)
-        if cfg.env_options is not None and not isinstance(cfg.env_options, Mapping):
-            raise ConfigError(
-                "env_options must be a mapping of scenario options (e.g. "
-                f"env_options={{keep_range: 0.9}}) or null, got {cfg.env_options!r}"
-            )
-        env_options = (
-            None
-            if cfg.env_options is None
-            else OmegaConf.to_container(cfg.env_options, resolve=True)
-        )
+        env_options = cfg.env_options  # checked by evaluate_checkpoint
+        if isinstance(env_options, DictConfig):
+            env_options = OmegaConf.to_container(env_options, resolve=True)
         r = evaluate_checkpoint(
             cfg.checkpoint,
             out,

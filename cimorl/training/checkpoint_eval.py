@@ -218,6 +218,11 @@ def evaluate_checkpoint(
     """
     from cimorl.plots import plot_front, plot_normalised_returns
 
+    if env_options is not None and not isinstance(env_options, Mapping):
+        raise ConfigError(
+            "env_options must be a mapping of scenario options (e.g. env_options={keep_range: "
+            f"0.9}}) or null, got {env_options!r}"
+        )
     path, out = Path(path), Path(out_dir)
     state = load_checkpoint(path)
     saved = OmegaConf.create(state["config"])
@@ -231,11 +236,6 @@ def evaluate_checkpoint(
             raise ConfigError(f"unknown evaluation option {key!r}; options: {list(OVERRIDABLE)}")
         cfg.experiment[key] = value
     if env_options:
-        if not isinstance(env_options, Mapping):
-            raise ConfigError(
-                f"env_options must be a mapping of scenario options (e.g. "
-                f"{{'keep_range': 0.9}}), got {env_options!r}"
-            )
         options = OmegaConf.to_container(cfg.env.get("options") or OmegaConf.create({}))
         cfg.env.options = {**options, **dict(env_options)}
     x = cfg.experiment
